@@ -1,0 +1,281 @@
+//! From raw score maps to keypoints: cell softmax and depth-to-space, non-maximum
+//! suppression, top-k, and bilinear descriptor sampling. Buffers are sized at construction.
+
+use crate::NetError;
+use crate::contract::KeypointLayout;
+
+/// Detection parameters; the defaults are the paper's (NMS radius 4, 2,000 keypoints).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DetectorConfig {
+    pub nms_radius: usize,
+    pub max_keypoints: usize,
+    /// Minimum score (probability) of a keypoint.
+    pub threshold: f32,
+    /// Keypoints closer than this to the image border are dropped (their descriptors
+    /// would be sampled from padding).
+    pub border: usize,
+}
+
+impl Default for DetectorConfig {
+    fn default() -> Self {
+        Self { nms_radius: 4, max_keypoints: 2000, threshold: 0.005, border: 4 }
+    }
+}
+
+/// Turns a score output into at most `max_keypoints` keypoints, allocation-free per call.
+#[derive(Debug, Clone)]
+pub struct KeypointDetector {
+    layout: KeypointLayout,
+    height: usize,
+    width: usize,
+    config: DetectorConfig,
+    /// Full-resolution probabilities (only filled for cell layouts).
+    probs: Vec<f32>,
+    row_max: Vec<f32>,
+    window_max: Vec<f32>,
+    candidates: Vec<(f32, u32)>,
+}
+
+const CELL: usize = 8;
+
+impl KeypointDetector {
+    pub fn new(layout: KeypointLayout, height: usize, width: usize, config: DetectorConfig) -> Self {
+        let n = height * width;
+        let probs = if matches!(layout, KeypointLayout::Cells { .. }) { vec![0.0; n] } else { Vec::new() };
+        Self {
+            layout,
+            height,
+            width,
+            config,
+            probs,
+            row_max: vec![0.0; n],
+            window_max: vec![0.0; n],
+            candidates: Vec::with_capacity(n),
+        }
+    }
+
+    pub fn config(&self) -> &DetectorConfig {
+        &self.config
+    }
+
+    /// Detects keypoints in `raw` (the model's `keypoint_scores` output) and writes their
+    /// model-pixel coordinates and scores, strongest first, replacing the buffers' contents.
+    pub fn detect(
+        &mut self,
+        raw: &[f32],
+        keypoints: &mut Vec<[f32; 2]>,
+        scores: &mut Vec<f32>,
+    ) -> Result<(), NetError> {
+        let (h, w) = (self.height, self.width);
+        let expected = match self.layout {
+            KeypointLayout::Cells { cells_h, cells_w } => 65 * cells_h * cells_w,
+            KeypointLayout::Dense => h * w,
+        };
+        if raw.len() != expected {
+            return Err(NetError::Config(format!(
+                "keypoint_scores has {} values, expected {expected}",
+                raw.len()
+            )));
+        }
+        if let KeypointLayout::Cells { cells_h, cells_w } = self.layout {
+            cells_to_probabilities(raw, cells_h, cells_w, &mut self.probs);
+        }
+        let probs: &[f32] = match self.layout {
+            KeypointLayout::Cells { .. } => &self.probs,
+            KeypointLayout::Dense => raw,
+        };
+        let r = self.config.nms_radius;
+        // Separable max filter over a (2r+1)² window: rows, then columns.
+        for y in 0..h {
+            let row = &probs[y * w..(y + 1) * w];
+            let out = &mut self.row_max[y * w..(y + 1) * w];
+            for x in 0..w {
+                let (lo, hi) = (x.saturating_sub(r), (x + r + 1).min(w));
+                out[x] = row[lo..hi].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            }
+        }
+        for y in 0..h {
+            let (lo, hi) = (y.saturating_sub(r), (y + r + 1).min(h));
+            let out = &mut self.window_max[y * w..(y + 1) * w];
+            out.copy_from_slice(&self.row_max[lo * w..(lo + 1) * w]);
+            for yy in lo + 1..hi {
+                let row = &self.row_max[yy * w..(yy + 1) * w];
+                out.iter_mut().zip(row).for_each(|(o, v)| *o = o.max(*v));
+            }
+        }
+        self.candidates.clear();
+        let b = self.config.border;
+        for y in b..h.saturating_sub(b) {
+            for x in b..w.saturating_sub(b) {
+                let i = y * w + x;
+                let s = probs[i];
+                if s >= self.config.threshold && s >= self.window_max[i] {
+                    self.candidates.push((s, i as u32));
+                }
+            }
+        }
+        // Strongest first, ties broken by position so results are deterministic.
+        let by_score = |a: &(f32, u32), b: &(f32, u32)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
+        let k = self.config.max_keypoints;
+        if self.candidates.len() > k && k > 0 {
+            self.candidates.select_nth_unstable_by(k - 1, by_score);
+            self.candidates.truncate(k);
+        }
+        self.candidates.truncate(k);
+        self.candidates.sort_unstable_by(by_score);
+        keypoints.clear();
+        scores.clear();
+        for &(s, i) in &self.candidates {
+            let i = i as usize;
+            keypoints.push([(i % w) as f32, (i / w) as f32]);
+            scores.push(s);
+        }
+        Ok(())
+    }
+}
+
+/// Softmax over the 65 channels of every 8×8 cell, dustbin dropped, depth-to-space.
+fn cells_to_probabilities(raw: &[f32], cells_h: usize, cells_w: usize, probs: &mut [f32]) {
+    let plane = cells_h * cells_w;
+    let width = cells_w * CELL;
+    for cy in 0..cells_h {
+        for cx in 0..cells_w {
+            let cell = cy * cells_w + cx;
+            let logit = |c: usize| raw[c * plane + cell];
+            let max = (0..65).map(logit).fold(f32::NEG_INFINITY, f32::max);
+            let total: f32 = (0..65).map(|c| (logit(c) - max).exp()).sum();
+            let inv = 1.0 / total;
+            for c in 0..64 {
+                let (dy, dx) = (c / CELL, c % CELL);
+                probs[(cy * CELL + dy) * width + cx * CELL + dx] = (logit(c) - max).exp() * inv;
+            }
+        }
+    }
+}
+
+/// Bilinearly samples a `[dim, map_h, map_w]` descriptor map at model-pixel keypoints
+/// (pixel centres aligned across the stride) and L2-normalises each descriptor.
+/// Replaces the contents of `out` with `keypoints.len() × dim` values.
+pub fn sample_descriptors(
+    map: &[f32],
+    dim: usize,
+    map_h: usize,
+    map_w: usize,
+    stride: usize,
+    keypoints: &[[f32; 2]],
+    out: &mut Vec<f32>,
+) {
+    out.clear();
+    let plane = map_h * map_w;
+    let s = stride as f32;
+    for kp in keypoints {
+        let fx = ((kp[0] + 0.5) / s - 0.5).clamp(0.0, (map_w - 1) as f32);
+        let fy = ((kp[1] + 0.5) / s - 0.5).clamp(0.0, (map_h - 1) as f32);
+        let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(map_w - 1), (y0 + 1).min(map_h - 1));
+        let (ax, ay) = (fx - x0 as f32, fy - y0 as f32);
+        let w00 = (1.0 - ax) * (1.0 - ay);
+        let w01 = ax * (1.0 - ay);
+        let w10 = (1.0 - ax) * ay;
+        let w11 = ax * ay;
+        let (i00, i01, i10, i11) = (y0 * map_w + x0, y0 * map_w + x1, y1 * map_w + x0, y1 * map_w + x1);
+        let start = out.len();
+        for c in 0..dim {
+            let p = &map[c * plane..(c + 1) * plane];
+            out.push(w00 * p[i00] + w01 * p[i01] + w10 * p[i10] + w11 * p[i11]);
+        }
+        let d = &mut out[start..];
+        let norm = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if norm > 0.0 {
+            d.iter_mut().for_each(|v| *v /= norm);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dense(h: usize, w: usize, peaks: &[(usize, usize, f32)]) -> Vec<f32> {
+        let mut m = vec![0.0; h * w];
+        for &(y, x, s) in peaks {
+            m[y * w + x] = s;
+        }
+        m
+    }
+
+    #[test]
+    fn nms_keeps_only_the_strongest_peak_within_the_radius() {
+        let cfg = DetectorConfig { nms_radius: 4, max_keypoints: 10, threshold: 0.01, border: 0 };
+        let mut d = KeypointDetector::new(KeypointLayout::Dense, 32, 32, cfg);
+        let m = dense(32, 32, &[(10, 10, 0.9), (12, 13, 0.5), (10, 20, 0.7)]);
+        let (mut k, mut s) = (Vec::new(), Vec::new());
+        d.detect(&m, &mut k, &mut s).unwrap();
+        assert_eq!(k, vec![[10.0, 10.0], [20.0, 10.0]]);
+        assert_eq!(s, vec![0.9, 0.7]);
+    }
+
+    #[test]
+    fn top_k_keeps_the_strongest_in_descending_order() {
+        let cfg = DetectorConfig { nms_radius: 1, max_keypoints: 3, threshold: 0.0, border: 0 };
+        let mut d = KeypointDetector::new(KeypointLayout::Dense, 16, 16, cfg);
+        let peaks: Vec<_> = (0..5).map(|i| (3 * i, 3 * i, 0.1 * (i + 1) as f32)).collect();
+        let (mut k, mut s) = (Vec::new(), Vec::new());
+        d.detect(&dense(16, 16, &peaks), &mut k, &mut s).unwrap();
+        assert_eq!(k.len(), 3);
+        assert!(s.windows(2).all(|p| p[0] >= p[1]));
+        assert_eq!(k[0], [12.0, 12.0]);
+    }
+
+    #[test]
+    fn cell_logits_map_to_their_pixel_by_depth_to_space() {
+        let (ch, cw) = (2, 3);
+        let plane = ch * cw;
+        let mut raw = vec![0.0; 65 * plane];
+        // Cell (1, 2), channel 8*3+5 → pixel (y = 8+3, x = 16+5); make it dominant.
+        raw[(8 * 3 + 5) * plane + (cw + 2)] = 20.0;
+        let cfg = DetectorConfig { nms_radius: 4, max_keypoints: 5, threshold: 0.5, border: 0 };
+        let mut d = KeypointDetector::new(KeypointLayout::Cells { cells_h: ch, cells_w: cw }, 16, 24, cfg);
+        let (mut k, mut s) = (Vec::new(), Vec::new());
+        d.detect(&raw, &mut k, &mut s).unwrap();
+        assert_eq!(k, vec![[21.0, 11.0]]);
+        assert!(s[0] > 0.99);
+    }
+
+    #[test]
+    fn dustbin_only_cells_yield_no_keypoints() {
+        let plane = 4;
+        let mut raw = vec![0.0; 65 * plane];
+        raw[64 * plane..].fill(30.0);
+        let mut d = KeypointDetector::new(
+            KeypointLayout::Cells { cells_h: 2, cells_w: 2 },
+            16,
+            16,
+            DetectorConfig { border: 0, ..DetectorConfig::default() },
+        );
+        let (mut k, mut s) = (Vec::new(), Vec::new());
+        d.detect(&raw, &mut k, &mut s).unwrap();
+        assert!(k.is_empty());
+    }
+
+    #[test]
+    fn border_keypoints_are_dropped() {
+        let cfg = DetectorConfig { nms_radius: 1, max_keypoints: 10, threshold: 0.1, border: 4 };
+        let mut d = KeypointDetector::new(KeypointLayout::Dense, 16, 16, cfg);
+        let (mut k, mut s) = (Vec::new(), Vec::new());
+        d.detect(&dense(16, 16, &[(1, 1, 0.9), (8, 8, 0.8)]), &mut k, &mut s).unwrap();
+        assert_eq!(k, vec![[8.0, 8.0]]);
+    }
+
+    #[test]
+    fn sampling_interpolates_between_cells_and_normalises() {
+        // 2-d descriptors on a 2×2 map with stride 8: left column (1,0), right column (0,1).
+        let map = vec![1.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0];
+        let mut out = Vec::new();
+        // Model x = 7.5 sits half-way between the centres of map columns 0 and 1.
+        sample_descriptors(&map, 2, 2, 2, 8, &[[7.5, 4.0], [3.5, 3.5]], &mut out);
+        let h = std::f32::consts::FRAC_1_SQRT_2;
+        assert!((out[0] - h).abs() < 1e-6 && (out[1] - h).abs() < 1e-6, "{out:?}");
+        assert!((out[2] - 1.0).abs() < 1e-6 && out[3].abs() < 1e-6);
+    }
+}

@@ -1,0 +1,140 @@
+//! tract against onnxruntime on the same model and the same input tensor.
+//!
+//! Needs the generated test models (`tools/setup.sh` writes them to `build/models/test`) and
+//! the project's Python venv with onnxruntime (`HFLOC_PYTHON`, default `.venv/bin/python`).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use hfloc_net::{Model, ModelConfig, Resampler, declared_input_size, load_gray};
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn python() -> PathBuf {
+    std::env::var_os("HFLOC_PYTHON").map_or_else(|| root().join(".venv/bin/python"), PathBuf::from)
+}
+
+fn test_model(name: &str) -> PathBuf {
+    let path = root().join("build/models/test").join(name);
+    assert!(path.is_file(), "{} is missing: run `bash tools/setup.sh` first", path.display());
+    path
+}
+
+fn read_f32(path: &Path) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+/// Cosine similarity of the two maps' `[1, D, h, w]` descriptor columns, worst and mean.
+fn column_cosines(a: &[f32], b: &[f32], dim: usize) -> (f32, f32) {
+    let plane = a.len() / dim;
+    let mut worst = 1.0f32;
+    let mut sum = 0.0f64;
+    for i in 0..plane {
+        let (mut ab, mut aa, mut bb) = (0.0f32, 0.0f32, 0.0f32);
+        for c in 0..dim {
+            let (x, y) = (a[c * plane + i], b[c * plane + i]);
+            ab += x * y;
+            aa += x * x;
+            bb += y * y;
+        }
+        let cos = ab / (aa.sqrt() * bb.sqrt()).max(1e-12);
+        worst = worst.min(cos);
+        sum += f64::from(cos);
+    }
+    (worst, (sum / plane as f64) as f32)
+}
+
+fn cosine(a: &[f32], b: &[f32]) -> f32 {
+    let ab: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+    let na: f32 = a.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let nb: f32 = b.iter().map(|x| x * x).sum::<f32>().sqrt();
+    ab / (na * nb)
+}
+
+/// Softmax over the 65 cell channels, then the largest difference in probability.
+fn max_probability_difference(a: &[f32], b: &[f32]) -> f32 {
+    let plane = a.len() / 65;
+    let probs = |m: &[f32], i: usize| {
+        let mx = (0..65).map(|c| m[c * plane + i]).fold(f32::NEG_INFINITY, f32::max);
+        let e: Vec<f32> = (0..65).map(|c| (m[c * plane + i] - mx).exp()).collect();
+        let s: f32 = e.iter().sum();
+        e.into_iter().map(move |v| v / s)
+    };
+    (0..plane).flat_map(|i| probs(a, i).zip(probs(b, i)).map(|(x, y)| (x - y).abs())).fold(0.0, f32::max)
+}
+
+struct Agreement {
+    keypoint_probability_max_diff: f32,
+    local_worst_cosine: f32,
+    local_mean_cosine: f32,
+    global_cosine: f32,
+}
+
+fn compare_with_onnxruntime(model_file: &str) -> Agreement {
+    let path = test_model(model_file);
+    let (height, width) = declared_input_size(&path).unwrap().expect("test models declare their input size");
+    let mut model = Model::load(&path, &ModelConfig { height, width, threads: 1 }).unwrap();
+
+    let image = load_gray(&root().join("maps/fountain-P11/images/0000.jpg")).unwrap();
+    let mut resampler = Resampler::new(image.width, image.height, width, height);
+    model.with_input(|input| resampler.resample(&image.pixels, image.width, input)).unwrap().unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    let input_path = dir.path().join("input.f32");
+    let bytes: Vec<u8> = model.with_input(|input| input.iter().flat_map(|v| v.to_le_bytes()).collect()).unwrap();
+    std::fs::write(&input_path, bytes).unwrap();
+    let status = Command::new(python())
+        .arg(root().join("tools/model/ort_run.py"))
+        .arg("--model")
+        .arg(&path)
+        .arg("--input")
+        .arg(&input_path)
+        .arg("--shape")
+        .arg(format!("1,1,{height},{width}"))
+        .arg("--out")
+        .arg(dir.path())
+        .status()
+        .unwrap_or_else(|e| panic!("cannot run {}: {e}", python().display()));
+    assert!(status.success(), "onnxruntime run failed");
+
+    let outputs = model.run().unwrap();
+    let layout = model.layout().clone();
+    let (ki, _) = layout.keypoints.unwrap();
+    let (li, dim, _) = layout.local.unwrap();
+    let (gi, _) = layout.global.unwrap();
+    let ort = |name: &str| read_f32(&dir.path().join(format!("{name}.f32")));
+    let (worst, mean) = column_cosines(outputs.slice(li).unwrap(), &ort("local_descriptors"), dim);
+    let agreement = Agreement {
+        keypoint_probability_max_diff: max_probability_difference(outputs.slice(ki).unwrap(), &ort("keypoint_scores")),
+        local_worst_cosine: worst,
+        local_mean_cosine: mean,
+        global_cosine: cosine(outputs.slice(gi).unwrap(), &ort("global_descriptor")),
+    };
+    eprintln!(
+        "{model_file}: keypoint prob max |diff| {:.2e}, local cosine worst {:.6} mean {:.6}, global cosine {:.6}",
+        agreement.keypoint_probability_max_diff,
+        agreement.local_worst_cosine,
+        agreement.local_mean_cosine,
+        agreement.global_cosine
+    );
+    agreement
+}
+
+#[test]
+fn fp32_model_agrees_with_onnxruntime() {
+    let a = compare_with_onnxruntime("hfnet-test-fp32.onnx");
+    assert!(a.keypoint_probability_max_diff < 1e-4);
+    assert!(a.local_worst_cosine > 0.999);
+    assert!(a.global_cosine > 0.999);
+}
+
+#[test]
+fn int8_model_agrees_with_onnxruntime_within_quantisation_tolerance() {
+    let a = compare_with_onnxruntime("hfnet-test-int8.onnx");
+    assert!(a.keypoint_probability_max_diff < 0.05);
+    assert!(a.local_mean_cosine > 0.99);
+    assert!(a.global_cosine > 0.99);
+}

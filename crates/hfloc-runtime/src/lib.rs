@@ -1,0 +1,7 @@
+//! hfloc-runtime: the on-device localizer.
+//!
+//! Turns one grayscale frame into a 6-DoF pose against a memory-mapped map, coarse to fine
+//! (retrieval → covisibility places → landmark-aware matching → P3P-RANSAC), allocation-free
+//! per frame once built. The camera loop in `hfloc-camera` drives it.
+
+pub mod localizer;

@@ -1,0 +1,473 @@
+//! The coarse-to-fine localizer (HF-Net, Sarlin et al. 2019, section 3):
+//! features → PCA-reduced global retrieval of prior frames → covisibility clustering into
+//! places → per place, landmark-aware 2D-3D matching → P3P-RANSAC + refinement, stopping at
+//! the first place that yields a pose with enough inliers.
+//!
+//! Every buffer is sized in [`Localizer::new`] from the map (its largest place) and the
+//! keypoint cap, so [`Localizer::localize`] allocates nothing of its own.
+
+use std::time::Instant;
+
+use half::f16;
+use hfloc_core::camera::Camera;
+use hfloc_core::covis::{CovisClusterer, Place};
+use hfloc_core::matching::{DbDescriptors, DEFAULT_TILE_ROWS, LandmarkMatcher, MatchBuffer};
+use hfloc_core::pose::Pose;
+use hfloc_core::ransac::{PnpRansac, PnpRansacConfig};
+use hfloc_core::retrieval::{MAX_PRIORS, Pca, Prior, top_k};
+use hfloc_map::map::{DescriptorEncoding, DescriptorRows, MapView};
+use hfloc_net::{FeatureExtractor, Features, NetError};
+
+/// Parameters of the localizer; the defaults are the paper's.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalizerConfig {
+    /// Prior frames retrieved by the global descriptor.
+    pub num_priors: usize,
+    /// Landmark-aware ratio test threshold.
+    pub ratio: f32,
+    /// P3P-RANSAC settings: 12 px threshold and 12 inliers by default.
+    pub ransac: PnpRansacConfig,
+    /// Places tried before giving up (at most `num_priors`).
+    pub max_places: usize,
+    /// When the previous frame localized, try its place first and skip retrieval.
+    pub temporal_prior: bool,
+}
+
+impl Default for LocalizerConfig {
+    fn default() -> Self {
+        Self {
+            num_priors: 10,
+            ratio: 0.9,
+            ransac: PnpRansacConfig { reprojection_threshold_px: 12.0, min_inliers: 12, ..PnpRansacConfig::default() },
+            max_places: MAX_PRIORS,
+            temporal_prior: false,
+        }
+    }
+}
+
+/// Errors of the localizer: configuration and model/map mismatches at start-up, inference
+/// failures per frame.
+#[derive(Debug, thiserror::Error)]
+pub enum LocalizeError {
+    #[error(transparent)]
+    Net(#[from] NetError),
+    #[error("map and model do not fit together: {0}")]
+    Mismatch(String),
+    #[error("invalid localizer configuration: {0}")]
+    Config(String),
+    #[error("{stage}: {message}")]
+    Stage { stage: &'static str, message: String },
+}
+
+fn stage(stage: &'static str) -> impl Fn(String) -> LocalizeError {
+    move |message| LocalizeError::Stage { stage, message }
+}
+
+/// How a localization ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LocalizeStatus {
+    /// A place gave a pose with at least `min_inliers` inliers.
+    Localized,
+    /// No place succeeded; the pose is the best prior frame's (a coarse estimate).
+    CoarseOnly,
+    /// The map retrieved nothing (no references or no global descriptor).
+    Failed,
+}
+
+impl LocalizeStatus {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Localized => "localized",
+            Self::CoarseOnly => "coarse",
+            Self::Failed => "failed",
+        }
+    }
+}
+
+/// Wall time per stage, in milliseconds, as in the paper's timing table.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimings {
+    pub features_ms: f64,
+    pub global_ms: f64,
+    pub covis_ms: f64,
+    pub matching_ms: f64,
+    pub pnp_ms: f64,
+}
+
+impl StageTimings {
+    pub fn total_ms(&self) -> f64 {
+        self.features_ms + self.global_ms + self.covis_ms + self.matching_ms + self.pnp_ms
+    }
+}
+
+/// The result of one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Localization {
+    pub status: LocalizeStatus,
+    /// World-to-camera pose (the best prior's when `status` is `CoarseOnly`).
+    pub pose: Pose,
+    pub inliers: usize,
+    /// 2D-3D matches in the chosen (or last tried) place.
+    pub matches: usize,
+    /// Index of the chosen place in retrieval order (0 = best), or of the last one tried.
+    pub place: usize,
+    pub places_tried: usize,
+    /// Map image index of the best prior frame, if any.
+    pub best_prior: Option<u32>,
+    /// Map image with the most inlier observations in the chosen place (for figures).
+    pub best_reference: Option<u32>,
+    pub keypoints: usize,
+    /// The temporal prior's place was tried first.
+    pub used_temporal_prior: bool,
+    /// Some capacity was exceeded and input was dropped deterministically.
+    pub truncated: bool,
+    pub timings: StageTimings,
+}
+
+/// One 2D-3D correspondence of the last localization, for figures and evaluation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Correspondence {
+    pub keypoint: [f32; 2],
+    pub point: u32,
+    /// Map observation row the keypoint matched.
+    pub observation: u32,
+    pub inlier: bool,
+}
+
+/// The localizer: a feature extractor, a map view and every workspace the hot path needs.
+pub struct Localizer<'m> {
+    map: MapView<'m>,
+    config: LocalizerConfig,
+    extractor: FeatureExtractor,
+    features: Features,
+    reduced: Vec<f32>,
+    priors: heapless::Vec<Prior, MAX_PRIORS>,
+    places: heapless::Vec<Place, MAX_PRIORS>,
+    clusterer: CovisClusterer,
+    matcher: LandmarkMatcher,
+    matches: MatchBuffer,
+    /// The current place's observations, copied contiguously so one matrix product covers
+    /// them: descriptor rows in the map's encoding, their 3D points and map rows.
+    place_f16: Vec<f16>,
+    place_i8: Vec<i8>,
+    place_points: Vec<u32>,
+    place_rows: Vec<u32>,
+    keypoints_2d: Vec<[f32; 2]>,
+    points_3d: Vec<[f32; 3]>,
+    ransac: PnpRansac,
+    /// Place of the last successful frame, for the temporal prior.
+    last_place: Option<Place>,
+    /// Per reference image, inlier observations in the chosen place (reset per frame).
+    reference_votes: Vec<u32>,
+    last_correspondences: usize,
+}
+
+impl std::fmt::Debug for Localizer<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Localizer").field("config", &self.config).finish_non_exhaustive()
+    }
+}
+
+impl<'m> Localizer<'m> {
+    /// Checks that `extractor` fits `map` and sizes every workspace.
+    pub fn new(map: MapView<'m>, extractor: FeatureExtractor, config: LocalizerConfig) -> Result<Self, LocalizeError> {
+        if config.num_priors == 0 || config.num_priors > MAX_PRIORS {
+            return Err(LocalizeError::Config(format!("num_priors {} must be in 1..={MAX_PRIORS}", config.num_priors)));
+        }
+        if !(config.ratio > 0.0 && config.ratio <= 1.0) {
+            return Err(LocalizeError::Config(format!("ratio {} must be in (0, 1]", config.ratio)));
+        }
+        let dim = extractor.dim();
+        if dim != map.local_desc_dim() {
+            return Err(LocalizeError::Mismatch(format!(
+                "model local descriptors have {dim} dimensions, the map's have {}",
+                map.local_desc_dim()
+            )));
+        }
+        let global_dim = extractor.global_dim();
+        if global_dim == 0 {
+            return Err(LocalizeError::Mismatch("the model set has no global descriptor for retrieval".into()));
+        }
+        if global_dim != map.pca_mean().len() {
+            return Err(LocalizeError::Mismatch(format!(
+                "model global descriptor has {global_dim} dimensions, the map's PCA expects {}",
+                map.pca_mean().len()
+            )));
+        }
+        let layout = extractor.local_layout();
+        let params = map.params();
+        if (layout.width, layout.height) != (params.input_width() as usize, params.input_height() as usize) {
+            return Err(LocalizeError::Mismatch(format!(
+                "model runs at {}x{}, the map was built at {}x{}",
+                layout.width,
+                layout.height,
+                params.input_width(),
+                params.input_height()
+            )));
+        }
+        // The largest place: the `num_priors` images with the most observations together.
+        let mut per_image: Vec<usize> =
+            (0..map.n_images()).map(|i| map.image_points(i).map_or(0, <[u32]>::len)).collect();
+        per_image.sort_unstable_by(|a, b| b.cmp(a));
+        let max_place_obs: usize = per_image.iter().take(config.num_priors).sum::<usize>().max(1);
+        let max_keypoints = extractor.max_keypoints();
+        let (place_f16, place_i8) = match map.descriptor_encoding() {
+            DescriptorEncoding::F16 => (vec![f16::ZERO; max_place_obs * dim], Vec::new()),
+            DescriptorEncoding::I8 => (Vec::new(), vec![0i8; max_place_obs * dim]),
+        };
+        let ransac = PnpRansac::new(max_keypoints, config.ransac).map_err(|e| LocalizeError::Config(e.to_string()))?;
+        let matcher = LandmarkMatcher::new(max_keypoints, dim, DEFAULT_TILE_ROWS)
+            .map_err(|e| LocalizeError::Config(e.to_string()))?;
+        Ok(Self {
+            features: extractor.new_features(),
+            reduced: vec![0.0; map.reduced_global_dim()],
+            priors: heapless::Vec::new(),
+            places: heapless::Vec::new(),
+            clusterer: CovisClusterer::new(map.n_images(), map.n_points()),
+            matcher,
+            matches: MatchBuffer::with_capacity(max_keypoints),
+            place_f16,
+            place_i8,
+            place_points: vec![0; max_place_obs],
+            place_rows: vec![0; max_place_obs],
+            keypoints_2d: Vec::with_capacity(max_keypoints),
+            points_3d: Vec::with_capacity(max_keypoints),
+            ransac,
+            last_place: None,
+            reference_votes: vec![0; map.n_images()],
+            last_correspondences: 0,
+            map,
+            config,
+            extractor,
+        })
+    }
+
+    pub fn config(&self) -> &LocalizerConfig {
+        &self.config
+    }
+
+    pub fn map(&self) -> &MapView<'m> {
+        &self.map
+    }
+
+    /// The features of the last frame.
+    pub fn features(&self) -> &Features {
+        &self.features
+    }
+
+    /// Forgets the temporal prior (e.g. after a camera restart).
+    pub fn reset_temporal_prior(&mut self) {
+        self.last_place = None;
+    }
+
+    /// Localizes one 8-bit grayscale frame (`stride` bytes per row) seen by `camera`.
+    pub fn localize(
+        &mut self,
+        pixels: &[u8],
+        width: usize,
+        height: usize,
+        stride: usize,
+        camera: &Camera,
+    ) -> Result<Localization, LocalizeError> {
+        if (camera.width as usize, camera.height as usize) != (width, height) {
+            return Err(LocalizeError::Mismatch(format!(
+                "camera is {}x{} but the frame is {width}x{height}",
+                camera.width, camera.height
+            )));
+        }
+        let mut timings = StageTimings::default();
+        let t = Instant::now();
+        self.extractor.extract(pixels, width, height, stride, &mut self.features)?;
+        timings.features_ms = ms(t);
+
+        let mut result = Localization {
+            status: LocalizeStatus::Failed,
+            pose: Pose::identity(),
+            inliers: 0,
+            matches: 0,
+            place: 0,
+            places_tried: 0,
+            best_prior: None,
+            best_reference: None,
+            keypoints: self.features.len(),
+            used_temporal_prior: false,
+            truncated: false,
+            timings,
+        };
+
+        if self.config.temporal_prior
+            && let Some(place) = self.last_place.take()
+        {
+            result.used_temporal_prior = true;
+            result.places_tried = 1;
+            let outcome = self.try_place(&place, camera, &mut result)?;
+            if outcome {
+                result.status = LocalizeStatus::Localized;
+                self.last_place = Some(place);
+                return Ok(result);
+            }
+        }
+
+        let t = Instant::now();
+        self.retrieve()?;
+        result.timings.global_ms = ms(t);
+        result.best_prior = self.priors.first().map(|p| p.image);
+
+        let t = Instant::now();
+        let map = self.map;
+        self.clusterer
+            .cluster(
+                &self.priors,
+                |i| map.image_points(i as usize).unwrap_or(&[]),
+                |p| map.point_images(p as usize).unwrap_or(&[]),
+                &mut self.places,
+            )
+            .map_err(|e| stage("covisibility")(e.to_string()))?;
+        result.timings.covis_ms = ms(t);
+
+        for index in 0..self.places.len().min(self.config.max_places) {
+            let place = self.places[index].clone();
+            result.place = index;
+            result.places_tried += 1;
+            if self.try_place(&place, camera, &mut result)? {
+                result.status = LocalizeStatus::Localized;
+                self.last_place = Some(place);
+                return Ok(result);
+            }
+        }
+        self.last_place = None;
+        if let Some(best) = result.best_prior {
+            let image = self.map.image(best as usize).ok_or_else(|| stage("coarse pose")(format!("no image {best}")))?;
+            result.pose = Pose::from_colmap(image.qvec(), image.tvec()).map_err(|e| stage("coarse pose")(e.to_string()))?;
+            result.status = LocalizeStatus::CoarseOnly;
+        }
+        Ok(result)
+    }
+
+    /// The 2D-3D correspondences of the last place tried, with RANSAC's inlier flags.
+    pub fn correspondences(&self) -> impl Iterator<Item = Correspondence> + '_ {
+        let inliers = self.ransac.inliers();
+        self.matches.as_slice().iter().take(self.last_correspondences).enumerate().map(move |(i, m)| Correspondence {
+            keypoint: self.features.keypoints[m.query as usize],
+            point: m.point,
+            observation: self.place_rows.get(m.db_row as usize).copied().unwrap_or(u32::MAX),
+            inlier: inliers.get(i).copied().unwrap_or(false),
+        })
+    }
+
+    /// PCA-projects the query's global descriptor and keeps the top `num_priors` references.
+    fn retrieve(&mut self) -> Result<(), LocalizeError> {
+        let pca = Pca::new(self.map.pca_mean(), self.map.pca_basis()).map_err(|e| stage("global")(e.to_string()))?;
+        pca.project(&self.features.global, &mut self.reduced).map_err(|e| stage("global")(e.to_string()))?;
+        top_k(&self.reduced, DbDescriptors::F16(self.map.global_descriptors()), self.config.num_priors, &mut self.priors)
+            .map_err(|e| stage("global")(e.to_string()))
+    }
+
+    /// Matches the frame against one place and runs PnP; true when the pose is accepted.
+    fn try_place(&mut self, place: &Place, camera: &Camera, result: &mut Localization) -> Result<bool, LocalizeError> {
+        let t = Instant::now();
+        let (rows, truncated) = self.gather_place(place);
+        result.truncated |= truncated;
+        self.matches.clear();
+        let dim = self.map.local_desc_dim();
+        let db = match self.map.descriptor_encoding() {
+            DescriptorEncoding::F16 => DbDescriptors::F16(&self.place_f16[..rows * dim]),
+            DescriptorEncoding::I8 => DbDescriptors::I8 { data: &self.place_i8[..rows * dim], scale: self.i8_scale() },
+        };
+        let stats = self
+            .matcher
+            .match_landmark_aware(&self.features.descriptors, db, &self.place_points[..rows], self.config.ratio, &mut self.matches)
+            .map_err(|e| stage("matching")(e.to_string()))?;
+        result.truncated |= stats.truncated > 0;
+        result.matches = self.matches.len();
+        self.keypoints_2d.clear();
+        self.points_3d.clear();
+        let xyz = self.map.points_xyz();
+        for m in self.matches.as_slice() {
+            self.keypoints_2d.push(self.features.keypoints[m.query as usize]);
+            self.points_3d.push(xyz[m.point as usize]);
+        }
+        self.last_correspondences = self.matches.len();
+        result.timings.matching_ms += ms(t);
+
+        let t = Instant::now();
+        let estimate = self.ransac.estimate(camera, &self.keypoints_2d, &self.points_3d);
+        result.timings.pnp_ms += ms(t);
+        let Ok(estimate) = estimate else {
+            return Ok(false);
+        };
+        result.truncated |= estimate.truncated;
+        result.inliers = estimate.num_inliers;
+        result.pose = estimate.pose;
+        result.best_reference = self.vote_best_reference();
+        Ok(estimate.num_inliers >= self.config.ransac.min_inliers)
+    }
+
+    fn i8_scale(&self) -> f32 {
+        match self.map.obs_descriptors() {
+            DescriptorRows::I8 { scale, .. } => scale,
+            DescriptorRows::F16(_) => 1.0,
+        }
+    }
+
+    /// Copies the place's observations into the contiguous scratch; frames beyond the
+    /// capacity are dropped whole, in place order (deterministic), and reported.
+    fn gather_place(&mut self, place: &Place) -> (usize, bool) {
+        let dim = self.map.local_desc_dim();
+        let capacity = self.place_points.len();
+        let mut rows = 0;
+        let mut truncated = false;
+        for &frame in &place.frames {
+            let Some(obs) = self.map.image_observations(frame as usize) else { continue };
+            let n = obs.len();
+            if rows + n > capacity {
+                truncated = true;
+                break;
+            }
+            self.place_points[rows..rows + n].copy_from_slice(obs.points);
+            for (k, row) in self.place_rows[rows..rows + n].iter_mut().enumerate() {
+                *row = obs.first + k as u32;
+            }
+            match obs.desc {
+                DescriptorRows::F16(d) => self.place_f16[rows * dim..(rows + n) * dim].copy_from_slice(d),
+                DescriptorRows::I8 { data, .. } => self.place_i8[rows * dim..(rows + n) * dim].copy_from_slice(data),
+            }
+            rows += n;
+        }
+        (rows, truncated)
+    }
+
+    /// The reference image whose observations gave the most inliers.
+    fn vote_best_reference(&mut self) -> Option<u32> {
+        let inliers = self.ransac.inliers();
+        let mut best: Option<(u32, u32)> = None;
+        let mut touched = 0usize;
+        for (m, inlier) in self.matches.as_slice().iter().zip(inliers) {
+            if !inlier {
+                continue;
+            }
+            let Some(image) = self.image_of_row(self.place_rows[m.db_row as usize]) else { continue };
+            let votes = &mut self.reference_votes[image as usize];
+            *votes += 1;
+            touched += 1;
+            if best.is_none_or(|(_, v)| *votes > v) {
+                best = Some((image, *votes));
+            }
+        }
+        if touched > 0 {
+            self.reference_votes.fill(0);
+        }
+        best.map(|(image, _)| image)
+    }
+
+    /// Map image owning observation `row` (images hold contiguous, ordered runs).
+    fn image_of_row(&self, row: u32) -> Option<u32> {
+        let images = self.map.images();
+        let index = images.partition_point(|image| image.obs_range().end <= row as usize);
+        (index < images.len()).then_some(index as u32)
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}

@@ -1,0 +1,141 @@
+//! The geometric stages end to end on a synthetic scene, without a network: pair selection,
+//! matching, Sampson verification, tracks and triangulation recover the known points and
+//! reject injected outliers.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use hfloc_core::triangulate::fundamental_from_poses;
+use hfmap::geometry::bearings;
+use hfmap::pairs::{PairParams, select_pairs};
+use hfmap::tracks::build_tracks;
+use hfmap::triangulation::{TriangulatedPoint, TriangulationParams, triangulate_tracks};
+use hfmap::verify::{MatchParams, PairMatches, match_pair};
+use nalgebra::{Vector2, Vector3};
+
+struct Outcome {
+    matches: Vec<PairMatches>,
+    points: Vec<TriangulatedPoint>,
+}
+
+fn run(scene: &common::Scene) -> Outcome {
+    let pairs = select_pairs(&scene.views, None, &PairParams::default());
+    let all_bearings: Vec<Vec<Vector3<f64>>> = scene
+        .views
+        .iter()
+        .zip(&scene.features.images)
+        .map(|(v, f)| bearings(&v.camera, &f.keypoints))
+        .collect();
+    let matches: Vec<PairMatches> = pairs
+        .iter()
+        .map(|&p| match_pair(p, &scene.views, &scene.features, &all_bearings, &MatchParams::default()).unwrap())
+        .collect();
+    let (tracks, _) = build_tracks(&scene.features.keypoint_counts(), &matches);
+    let (points, _) = triangulate_tracks(
+        &scene.views,
+        &scene.features,
+        &all_bearings,
+        &tracks,
+        &TriangulationParams::default(),
+    );
+    Outcome { matches, points }
+}
+
+/// The single ground-truth point every observation of `point` sees, or `None` if they disagree.
+fn truth_of(scene: &common::Scene, point: &TriangulatedPoint) -> Option<usize> {
+    let ids: Vec<Option<usize>> =
+        point.observations.iter().map(|&(i, k)| scene.truth[i as usize][k as usize]).collect();
+    let first = ids[0]?;
+    ids.iter().all(|id| *id == Some(first)).then_some(first)
+}
+
+#[test]
+fn clean_synthetic_scene_is_recovered_to_a_micrometre() {
+    let scene = common::scene(6, 12.0, 300, 40, 7);
+    let outcome = run(&scene);
+    let seen_twice = (0..scene.points.len())
+        .filter(|&p| (0..scene.views.len()).filter(|&i| scene.keypoint_of(i, p).is_some()).count() >= 2)
+        .count();
+    assert!(outcome.points.len() as f64 >= 0.95 * seen_twice as f64, "{} of {seen_twice}", outcome.points.len());
+    let mut worst: f64 = 0.0;
+    for point in &outcome.points {
+        let id = truth_of(&scene, point).expect("a track mixes ground-truth points");
+        worst = worst.max((point.xyz - scene.points[id]).norm());
+    }
+    assert!(worst < 1e-6, "worst 3D error {worst}");
+    // Each ground-truth point appears at most once: tracks were merged across all pairs.
+    let mut ids: Vec<usize> = outcome.points.iter().filter_map(|p| truth_of(&scene, p)).collect();
+    ids.sort_unstable();
+    let before = ids.len();
+    ids.dedup();
+    assert_eq!(before, ids.len());
+}
+
+#[test]
+fn swapped_descriptors_are_rejected_by_the_epipolar_check() {
+    let mut scene = common::scene(6, 12.0, 300, 40, 11);
+    // In image 2, exchange the descriptors of 30 pairs of true keypoints: each now matches the
+    // other point's observations elsewhere, which lie off its epipolar lines.
+    let dim = scene.features.dim;
+    let true_kps: Vec<usize> = (0..scene.truth[2].len()).filter(|&k| scene.truth[2][k].is_some()).take(60).collect();
+    let mut swapped = Vec::new();
+    for pair in true_kps.chunks_exact(2) {
+        let (a, b) = (pair[0], pair[1]);
+        let desc = &mut scene.features.images[2].descriptors;
+        for c in 0..dim {
+            desc.swap(a * dim + c, b * dim + c);
+        }
+        swapped.extend([a as u32, b as u32]);
+    }
+    let outcome = run(&scene);
+    let wrong_verified: usize = outcome
+        .matches
+        .iter()
+        .flat_map(|m| m.verified.iter().map(move |v| (m.pair, v)))
+        .filter(|(pair, v)| {
+            let ta = scene.truth[pair.a as usize][v.kp_a as usize];
+            let tb = scene.truth[pair.b as usize][v.kp_b as usize];
+            ta.is_none() || ta != tb
+        })
+        .count();
+    let total_verified: usize = outcome.matches.iter().map(|m| m.verified.len()).sum();
+    assert!(wrong_verified * 100 <= total_verified, "{wrong_verified} wrong of {total_verified} verified");
+    for point in &outcome.points {
+        let id = truth_of(&scene, point).expect("a wrong match survived into a point");
+        assert!((point.xyz - scene.points[id]).norm() < 1e-6);
+        assert!(!point.observations.iter().any(|&(i, k)| i == 2 && swapped.contains(&k)));
+    }
+}
+
+#[test]
+fn an_outlier_on_the_epipolar_line_is_dropped_by_reprojection() {
+    let mut scene = common::scene(6, 12.0, 300, 0, 5);
+    // A point seen by every camera; its keypoint in image 2 slides 15 px along the epipolar
+    // line of its image-1 observation, so the (1, 2) match passes the Sampson check.
+    let point = (0..scene.points.len())
+        .find(|&p| (0..6).all(|i| scene.keypoint_of(i, p).is_some()))
+        .expect("a point seen by all cameras");
+    let (k1, k2) = (scene.keypoint_of(1, point).unwrap(), scene.keypoint_of(2, point).unwrap());
+    let (v1, v2) = (scene.views[1], scene.views[3]);
+    // Image 2 has lens distortion in this scene; pick image 3 instead if so.
+    let (target, kt, vt) = if scene.views[2].camera.has_distortion_terms() {
+        (3, scene.keypoint_of(3, point).unwrap(), v2)
+    } else {
+        (2, k2, scene.views[2])
+    };
+    let f = fundamental_from_poses(&v1.camera, &v1.pose, &vt.camera, &vt.pose);
+    let p1 = scene.pixel(1, k1);
+    let line = f * Vector3::new(p1.x, p1.y, 1.0);
+    let dir = Vector2::new(-line.y, line.x).normalize() * 15.0;
+    scene.shift(target, kt, [dir.x as f32, dir.y as f32]);
+
+    let outcome = run(&scene);
+    let recovered = outcome
+        .points
+        .iter()
+        .find(|p| p.observations.iter().any(|&(i, k)| i == 1 && k == k1 as u32))
+        .expect("the point is still triangulated from the other views");
+    assert!(!recovered.observations.contains(&(target as u32, kt as u32)), "{:?}", recovered.observations);
+    assert!(recovered.observations.len() >= 4);
+    assert!((recovered.xyz - scene.points[point]).norm() < 1e-6);
+}

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Installs what hfloc's build, tests and demo need on a fresh Debian machine, and generates
+# the CI test models. Idempotent: a second run only checks.
+set -euo pipefail
+root=$(cd "$(dirname "$0")/.." && pwd)
+cd "$root"
+
+log() { printf '[setup] %s\n' "$*" >&2; }
+
+command -v cargo >/dev/null || { log "cargo not found: install Rust (rustup) first"; exit 1; }
+
+# libclang for the v4l crate's bindgen (V4L2 capture in hfloc-camera).
+if ! compgen -G "/usr/lib/llvm-*/lib/libclang*.so*" >/dev/null; then
+  log "installing libclang-dev (bindgen for V4L2)"
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get update -qq && apt-get install -y -qq libclang-dev >/dev/null
+fi
+
+# Python model tooling: Debian's CPU PyTorch, a venv with onnx and onnxruntime.
+bash tools/model/setup.sh
+
+# The architecture-true HF-Net with seeded random weights, fp32 and int8, for the tests.
+test_models=build/models/test
+if [ ! -s "$test_models/hfnet-test-fp32.onnx" ] || [ ! -s "$test_models/hfnet-test-int8.onnx" ]; then
+  log "exporting the HF-Net test models to $test_models"
+  .venv/bin/python tools/model/export_test_model.py --seed 0 --height 240 --width 320 --out "$test_models"
+fi
+log "ready"

@@ -35,12 +35,16 @@ pub use config::{
     ReplayConfig, RuntimeConfig, SinkConfig, SinkTarget,
 };
 pub use frame::{FrameFormat, GrayFrame};
-pub use pipeline::{Backoff, LoopConfig, LoopError, LoopReport, run_loop};
-pub use plan::{CameraIntrinsics, RunOverrides, RunPlan, SourceSpec};
+pub use pipeline::{Backoff, LatencySummary, LoopConfig, LoopEnd, LoopError, LoopReport, run_loop};
+pub use plan::{CameraIntrinsics, PlanError, RunOverrides, RunPlan, SourceSpec};
+pub use platform::{install_stop_signals, pin_current_thread};
 pub use processor::{
     FrameContext, FrameOutcome, FrameProcessor, PoseRecord, PoseStatus, TemporalPrior,
 };
-pub use sink::{PoseSink, SinkOutcome, SinkStats};
+pub use sink::{
+    JsonLine, MemorySink, PoseSink, SinkError, SinkOutcome, SinkStats, UdpSink, WriterSink,
+    format_json_line, open_sink,
+};
 pub use source::{FrameSource, ReplayOptions, ReplaySize, ReplaySource, SourceError};
 #[cfg(feature = "v4l2")]
 pub use v4l2::{V4l2Options, V4l2Source};

@@ -23,6 +23,33 @@ enum Command {
     Features(FeaturesArgs),
     /// Localize images against a map image; writes `NAME QW QX QY QZ TX TY TZ` per image.
     Localize(LocalizeArgs),
+    /// The device loop: capture (V4L2 or replay), localize within the frame budget, stream poses.
+    Run(RunArgs),
+}
+
+#[derive(Debug, Args)]
+struct RunArgs {
+    /// Board configuration (firmware-config/*.toml).
+    #[arg(long)]
+    config: PathBuf,
+    /// Frame source overriding the config: `camera`, `v4l2:/dev/videoN` or `replay:<dir|list>`.
+    #[arg(long)]
+    source: Option<hfloc_camera::SourceSpec>,
+    #[arg(long)]
+    map: Option<PathBuf>,
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[arg(long)]
+    global_model: Option<PathBuf>,
+    /// Sink overriding the config: `stdout`, `file:PATH` or `udp:HOST:PORT`.
+    #[arg(long)]
+    sink: Option<hfloc_camera::SinkTarget>,
+    /// Stop after this many frames.
+    #[arg(long)]
+    frames: Option<u64>,
+    /// Frame arena reserved for inference, in MiB (keeps tract off the system allocator).
+    #[arg(long, default_value_t = 512)]
+    arena_mib: usize,
 }
 
 /// Model selection shared by every subcommand that runs a network.
@@ -79,6 +106,9 @@ struct FeaturesArgs {
     /// Images (JPEG or PNG).
     #[arg(long = "image", required = true, num_args = 1..)]
     images: Vec<PathBuf>,
+    /// Runs per image; the table reports the median run (the first run warms up).
+    #[arg(long, default_value_t = 1)]
+    repeat: usize,
 }
 
 #[derive(Debug, Args)]
@@ -119,7 +149,83 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Features(args) => features(&args),
         Command::Localize(args) => localize(&args),
+        Command::Run(args) => run(&args),
     }
+}
+
+/// The frame arena: inference scopes allocate from a region reserved in `hfloc run`.
+#[global_allocator]
+static ALLOCATOR: hfloc_net::arena::FrameArena = hfloc_net::arena::FrameArena::new();
+
+fn run(args: &RunArgs) -> Result<()> {
+    use std::sync::Arc;
+    use std::sync::atomic::AtomicBool;
+
+    let config = hfloc_camera::BoardConfig::load(&args.config)?;
+    let overrides = hfloc_camera::RunOverrides {
+        source: args.source.clone(),
+        map: args.map.clone(),
+        model: args.model.clone(),
+        global_model: args.global_model.clone(),
+        sink: args.sink.clone(),
+        frames: args.frames,
+    };
+    let mut plan = hfloc_camera::RunPlan::prepare(config, overrides)?;
+    plan.pin_cores()?;
+    if !hfloc_net::arena::reserve(args.arena_mib << 20) {
+        bail!("cannot reserve a {} MiB frame arena", args.arena_mib);
+    }
+
+    let map_path = plan.config.map.path.clone();
+    let map_file = Map::open(&map_path).with_context(|| format!("opening map {}", map_path.display()))?;
+    let map = map_file.view();
+    let params = map.params();
+    let (width, height) = (params.input_width(), params.input_height());
+    let model = &plan.config.model;
+    if (model.input_width, model.input_height) != (width, height) {
+        bail!(
+            "{}: `model.input_width`/`model.input_height` are {}x{} but the map {} was built at {width}x{height}",
+            args.config.display(),
+            model.input_width,
+            model.input_height,
+            map_path.display()
+        );
+    }
+    let net_config = ModelConfig { height: height as usize, width: width as usize, threads: plan.config.runtime.threads };
+    let models = ModelSet::load(&model.path, &net_config, model.global_path.as_deref().map(|p| (p, &net_config)))?;
+    let extractor = FeatureExtractor::new(models, DetectorConfig::default())?;
+    let localizer_config = LocalizerConfig { temporal_prior: true, ..LocalizerConfig::default() };
+    let localizer = Localizer::new(map, extractor, localizer_config).with_context(|| format!("map {}", map_path.display()))?;
+
+    let i = &plan.intrinsics;
+    let camera = Camera::from_colmap(&i.model, i.width, i.height, &i.params)
+        .and_then(|c| c.resized_to(plan.frame_format.width, plan.frame_format.height))
+        .context("camera intrinsics")?;
+    let mut processor = hfloc_runtime::processor::LocalizingProcessor::new(localizer, camera);
+
+    let stop = Arc::new(AtomicBool::new(false));
+    hfloc_camera::install_stop_signals(&stop)?;
+    let report =
+        hfloc_camera::run_loop(&plan.loop_config, &mut plan.source, &mut processor, &mut plan.sink, &stop, plan.max_frames)?;
+    log::info!(
+        "{:?} after {} frames in {:.1} s: {:.1} Hz achieved, {} localized ({} via the temporal prior), {} dropped, {} skipped, latency p50 {} us p99 {} us",
+        report.end,
+        report.frames_captured,
+        report.elapsed.as_secs_f64(),
+        report.achieved_rate_hz,
+        report.frames_localized,
+        report.prior_hits,
+        report.frames_dropped,
+        report.frames_skipped,
+        report.latency.p50_us,
+        report.latency.p99_us
+    );
+    log::info!(
+        "processing p50 with the temporal prior {} us, without {} us",
+        report.processing_with_prior.p50_us,
+        report.processing_without_prior.p50_us
+    );
+    Ok(())
 }
 
 fn query_camera(path: &std::path::Path, id: Option<u32>) -> Result<Camera> {
@@ -247,10 +353,15 @@ fn features(args: &FeaturesArgs) -> Result<()> {
     let mut totals = Vec::with_capacity(args.images.len());
     for path in &args.images {
         let image = load_gray(path)?;
-        extractor
-            .extract(&image.pixels, image.width, image.height, image.width, &mut features)
-            .with_context(|| format!("extracting features from {}", path.display()))?;
-        let t = features.timings;
+        let mut runs = Vec::with_capacity(args.repeat.max(1));
+        for _ in 0..args.repeat.max(1) {
+            extractor
+                .extract(&image.pixels, image.width, image.height, image.width, &mut features)
+                .with_context(|| format!("extracting features from {}", path.display()))?;
+            runs.push(features.timings);
+        }
+        runs.sort_by(|a, b| a.total_ms().total_cmp(&b.total_ms()));
+        let t = runs[runs.len() / 2];
         totals.push(t.total_ms());
         println!(
             "{:<28} {:>9} {:>5} {:>6} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",

@@ -120,6 +120,10 @@ struct BuildArgs {
     /// No progress bar.
     #[arg(long)]
     no_progress: bool,
+    /// Run every stage and log the statistics, but write nothing (a global model is then
+    /// optional, to evaluate local features alone).
+    #[arg(long)]
+    dry_run: bool,
     /// Output map file.
     #[arg(long)]
     out: PathBuf,
@@ -217,6 +221,7 @@ fn build(args: &BuildArgs) -> Result<()> {
         max_pca_dim: args.pca_dim,
         out: args.out.clone(),
         progress: !args.no_progress,
+        dry_run: args.dry_run,
     };
     build_map(&config).with_context(|| format!("building map {}", args.out.display()))?;
     Ok(())

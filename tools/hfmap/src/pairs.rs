@@ -8,7 +8,8 @@
 //!    of the two axes; if it lies in front of both cameras, its distance along this axis is one
 //!    depth estimate. The camera's depth is their median. Cameras with no converging partner
 //!    take the scene's median depth, and a scene with no converging pair at all takes
-//!    [`FALLBACK_DEPTH_BASELINES`] times the median nearest-neighbour baseline.
+//!    [`FALLBACK_DEPTH_BASELINES`] times the median nearest-neighbour baseline (or 1 when all
+//!    centres coincide: for a purely rotating camera, overlap does not depend on depth).
 //! 2. **Frustum overlap.** A 5 × 5 grid of pixels of camera `a`, back-projected to 0.5×, 1× and
 //!    2× its depth (75 samples), is projected into camera `b`; the overlap `a → b` is the
 //!    fraction that lands inside `b`'s image in front of it.
@@ -83,12 +84,11 @@ fn median(values: &mut [f64]) -> Option<f64> {
     }
     values.sort_by(f64::total_cmp);
     let mid = values.len() / 2;
-    Some(if values.len() % 2 == 0 { 0.5 * (values[mid - 1] + values[mid]) } else { values[mid] })
+    Some(if values.len().is_multiple_of(2) { 0.5 * (values[mid - 1] + values[mid]) } else { values[mid] })
 }
 
-/// Scene depth of every view along its optical axis (rule 1 of the module docs); `None`
-/// only for a view alone in its scene.
-pub fn scene_depths(views: &[View]) -> Vec<Option<f64>> {
+/// Scene depth of every view along its optical axis (rule 1 of the module docs).
+pub fn scene_depths(views: &[View]) -> Vec<f64> {
     let mut depths: Vec<Option<f64>> = views
         .iter()
         .enumerate()
@@ -125,7 +125,8 @@ pub fn scene_depths(views: &[View]) -> Vec<Option<f64>> {
                         .min_by(f64::total_cmp)
                 })
                 .collect();
-            median(&mut nearest).map(|b| b * FALLBACK_DEPTH_BASELINES)
+            // All centres coincide (a rotating camera): overlap does not depend on depth.
+            Some(median(&mut nearest).map_or(1.0, |b| b * FALLBACK_DEPTH_BASELINES))
         });
         for &i in &members {
             if depths[i].is_none() {
@@ -133,7 +134,7 @@ pub fn scene_depths(views: &[View]) -> Vec<Option<f64>> {
             }
         }
     }
-    depths
+    depths.into_iter().map(|d| d.unwrap_or(1.0)).collect()
 }
 
 /// Fraction of `from`'s frustum samples at `depth` that `to` sees (rule 2).
@@ -175,9 +176,7 @@ pub fn pose_pairs(views: &[View], params: &PairParams) -> Vec<(u32, u32)> {
     let mut pairs = Vec::new();
     for a in 0..views.len() {
         for b in a + 1..views.len() {
-            if let (Some(da), Some(db)) = (depths[a], depths[b])
-                && covisible_by_pose(&views[a], da, &views[b], db, params)
-            {
+            if covisible_by_pose(&views[a], depths[a], &views[b], depths[b], params) {
                 pairs.push((a as u32, b as u32));
             }
         }
@@ -277,7 +276,7 @@ mod tests {
         let (s, t) = axes_closest_approach(&views[0].pose, &views[1].pose).unwrap();
         assert!((s - 4.0).abs() < 1e-9 && (t - 4.0).abs() < 1e-9, "{s} {t}");
         let depths = scene_depths(&views);
-        assert!((depths[0].unwrap() - 4.0).abs() < 1e-9);
+        assert!((depths[0] - 4.0).abs() < 1e-9);
     }
 
     #[test]
@@ -285,7 +284,7 @@ mod tests {
         let views = vec![view([0.0, 0.0, 0.0], [0.0, 0.0, 10.0], 0), view([1.0, 0.0, 0.0], [1.0, 0.0, 10.0], 0)];
         assert!(axes_closest_approach(&views[0].pose, &views[1].pose).is_none());
         let depths = scene_depths(&views);
-        assert!((depths[0].unwrap() - FALLBACK_DEPTH_BASELINES).abs() < 1e-9, "{depths:?}");
+        assert!((depths[0] - FALLBACK_DEPTH_BASELINES).abs() < 1e-9, "{depths:?}");
         // Sideways by a tenth of the depth: the frustums overlap almost entirely.
         assert!(covisible_by_pose(&views[0], 10.0, &views[1], 10.0, &PairParams::default()));
     }
@@ -298,12 +297,12 @@ mod tests {
 
     #[test]
     fn ring_neighbours_pair_and_opposite_views_do_not() {
-        let views = ring(12, 30.0);
+        let views = ring(14, 25.0);
         let pairs = pose_pairs(&views, &PairParams::default());
-        assert!(pairs.contains(&(0, 1)) && pairs.contains(&(0, 2)) && pairs.contains(&(0, 11)));
-        // 90° apart exceeds the view angle; 180° apart face each other and share the target,
-        // yet look in opposite directions.
-        assert!(!pairs.contains(&(0, 3)) && !pairs.contains(&(0, 6)));
+        assert!(pairs.contains(&(0, 1)) && pairs.contains(&(0, 2)) && pairs.contains(&(0, 13)));
+        // 75° apart exceeds the view angle; 175° apart the views share the target (their
+        // frustums overlap) yet look at its opposite faces.
+        assert!(!pairs.contains(&(0, 3)) && !pairs.contains(&(0, 7)));
     }
 
     #[test]

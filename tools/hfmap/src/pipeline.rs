@@ -36,6 +36,9 @@ pub struct BuildConfig {
     pub out: PathBuf,
     /// Draw a progress bar during extraction (indicatif hides it off a terminal anyway).
     pub progress: bool,
+    /// Run every stage up to triangulation and report, but write nothing; a model set
+    /// without a global descriptor is then accepted (to evaluate local features alone).
+    pub dry_run: bool,
 }
 
 impl BuildConfig {
@@ -53,19 +56,19 @@ impl BuildConfig {
         if !(self.matching.ratio > 0.0 && self.matching.ratio <= 1.0) {
             return bad("ratio", self.matching.ratio.to_string(), "the ratio test needs a value in (0, 1]");
         }
-        if !(self.matching.max_sampson_px > 0.0) {
+        if !positive(self.matching.max_sampson_px) {
             return bad("max-sampson-px", self.matching.max_sampson_px.to_string(), "must be positive");
         }
         if self.triangulation.min_views < 2 {
             return bad("min-views", self.triangulation.min_views.to_string(), "a point needs at least two views");
         }
-        if !(self.triangulation.max_reprojection_px > 0.0) {
+        if !positive(self.triangulation.max_reprojection_px) {
             return bad("max-reprojection-px", self.triangulation.max_reprojection_px.to_string(), "must be positive");
         }
-        if !(self.triangulation.min_angle_deg >= 0.0) {
+        if !non_negative(self.triangulation.min_angle_deg) {
             return bad("min-angle-deg", self.triangulation.min_angle_deg.to_string(), "must be non-negative");
         }
-        if !(self.pairs.max_view_angle_deg >= 0.0) || !(0.0..=1.0).contains(&self.pairs.min_overlap) {
+        if !non_negative(self.pairs.max_view_angle_deg) || !(0.0..=1.0).contains(&self.pairs.min_overlap) {
             return bad(
                 "pair rule",
                 format!("max view angle {}, min overlap {}", self.pairs.max_view_angle_deg, self.pairs.min_overlap),
@@ -79,8 +82,18 @@ impl BuildConfig {
     }
 }
 
+/// `x > 0`, false for NaN.
+fn positive(x: f64) -> bool {
+    x > 0.0
+}
+
+/// `x >= 0`, false for NaN.
+fn non_negative(x: f64) -> bool {
+    x >= 0.0
+}
+
 /// Runs every stage, writes the map atomically to `config.out` and the build report next to
-/// it, and returns the report.
+/// it (neither with `dry_run`), and returns the report.
 pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
     config.validate()?;
     let start = Instant::now();
@@ -115,7 +128,7 @@ pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
     } else {
         ProgressBar::with_draw_target(Some(references.images.len() as u64), ProgressDrawTarget::hidden())
     };
-    let extraction = extract_all(&config.extractor, &references.images, &references.cameras, &pool, &progress, true)?;
+    let extraction = extract_all(&config.extractor, &references.images, &references.cameras, &pool, &progress, !config.dry_run)?;
     progress.finish_and_clear();
     let features = extraction.features;
     log::info!(
@@ -188,30 +201,47 @@ pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
         triangulation_seconds
     );
 
+    let mut observations_per_image = vec![0usize; references.images.len()];
+    for point in &points {
+        for &(image, _) in &point.observations {
+            observations_per_image[image as usize] += 1;
+        }
+    }
+    let n_obs: usize = observations_per_image.iter().sum();
+    log::info!(
+        "{} observations: {:.1} per image, mean track length {:.2}, ratio of matched keypoints {:.3}",
+        n_obs,
+        n_obs as f64 / references.images.len().max(1) as f64,
+        n_obs as f64 / points.len().max(1) as f64,
+        n_obs as f64 / features.total_keypoints().max(1) as f64
+    );
+
     // 5. Map.
     let t_write = Instant::now();
-    let identity = ModelIdentity {
-        name: extraction.model_identity.clone(),
-        xxh3: config.extractor.model_xxh3()?,
-        input_width: config.extractor.local.width as u32,
-        input_height: config.extractor.local.height as u32,
-    };
-    let data = assemble_map(&references, &features, &points, &identity, config.encoding, config.max_pca_dim)?;
-    if let Some(parent) = config.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|e| BuildError::io(parent, e))?;
+    if !config.dry_run {
+        let identity = ModelIdentity {
+            name: extraction.model_identity.clone(),
+            xxh3: config.extractor.model_xxh3()?,
+            input_width: config.extractor.local.width as u32,
+            input_height: config.extractor.local.height as u32,
+        };
+        let data = assemble_map(&references, &features, &points, &identity, config.encoding, config.max_pca_dim)?;
+        if let Some(parent) = config.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent).map_err(|e| BuildError::io(parent, e))?;
+        }
+        write_map(&config.out, &data).map_err(|source| BuildError::WriteMap { path: config.out.clone(), source })?;
     }
-    write_map(&config.out, &data).map_err(|source| BuildError::WriteMap { path: config.out.clone(), source })?;
     let writing_seconds = t_write.elapsed().as_secs_f64();
 
     let images = references
         .images
         .iter()
         .zip(&features.images)
-        .zip(&data.images)
-        .map(|((reference, f), image)| ImageReport {
+        .zip(&observations_per_image)
+        .map(|((reference, f), &observations)| ImageReport {
             name: reference.name.clone(),
             keypoints: f.keypoints.len(),
-            observations: (image.obs_end - image.obs_start) as usize,
+            observations,
         })
         .collect();
     let report = BuildReport {
@@ -241,13 +271,16 @@ pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
         },
         images,
     };
-    write_report(&report_path(&config.out), &report)?;
-    log::info!(
-        "wrote {} ({} points, {} observations) in {:.1} s total",
-        config.out.display(),
-        data.points_xyz.len(),
-        data.obs_point.len(),
-        report.seconds.total
-    );
+    if config.dry_run {
+        log::info!("dry run: nothing written ({:.1} s total)", report.seconds.total);
+    } else {
+        write_report(&report_path(&config.out), &report)?;
+        log::info!(
+            "wrote {} ({} points, {n_obs} observations) in {:.1} s total",
+            config.out.display(),
+            points.len(),
+            report.seconds.total
+        );
+    }
     Ok(report)
 }

@@ -202,8 +202,11 @@ mod tests {
             .collect()
     }
 
+    type Keypoints = Vec<Vec<[f32; 2]>>;
+    type Bearings = Vec<Vec<Vector3<f64>>>;
+
     /// One keypoint per view observing `point`, plus per-view pixel offsets.
-    fn observe(views: &[View], point: &Vector3<f64>, offsets: &[[f32; 2]]) -> (Vec<Vec<[f32; 2]>>, Vec<Vec<Vector3<f64>>>) {
+    fn observe(views: &[View], point: &Vector3<f64>, offsets: &[[f32; 2]]) -> (Keypoints, Bearings) {
         let keypoints: Vec<Vec<[f32; 2]>> = views
             .iter()
             .zip(offsets)

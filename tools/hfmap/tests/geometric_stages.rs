@@ -63,6 +63,7 @@ fn clean_synthetic_scene_is_recovered_to_a_micrometre() {
         worst = worst.max((point.xyz - scene.points[id]).norm());
     }
     assert!(worst < 1e-6, "worst 3D error {worst}");
+    eprintln!("{} points of {seen_twice} seen twice, worst error {worst:e}", outcome.points.len());
     // Each ground-truth point appears at most once: tracks were merged across all pairs.
     let mut ids: Vec<usize> = outcome.points.iter().filter_map(|p| truth_of(&scene, p)).collect();
     ids.sort_unstable();
@@ -87,6 +88,16 @@ fn swapped_descriptors_are_rejected_by_the_epipolar_check() {
         }
         swapped.extend([a as u32, b as u32]);
     }
+    // The swap does produce wrong putative matches: the descriptors alone cannot tell.
+    let putative = hfloc_core::matching::mutual_nn_ratio(
+        &scene.features.images[1].descriptors,
+        &scene.features.images[2].descriptors,
+        dim,
+        MatchParams::default().ratio,
+    )
+    .unwrap();
+    let wrong_putative = putative.iter().filter(|(_, j)| swapped.contains(j)).count();
+    assert!(wrong_putative >= 20, "{wrong_putative}");
     let outcome = run(&scene);
     let wrong_verified: usize = outcome
         .matches
@@ -110,19 +121,16 @@ fn swapped_descriptors_are_rejected_by_the_epipolar_check() {
 #[test]
 fn an_outlier_on_the_epipolar_line_is_dropped_by_reprojection() {
     let mut scene = common::scene(6, 12.0, 300, 0, 5);
-    // A point seen by every camera; its keypoint in image 2 slides 15 px along the epipolar
-    // line of its image-1 observation, so the (1, 2) match passes the Sampson check.
+    // A point seen by every camera; its keypoint in image 3 slides 15 px along the epipolar
+    // line of its image-1 observation, so the (1, 3) match passes the Sampson check.
     let point = (0..scene.points.len())
         .find(|&p| (0..6).all(|i| scene.keypoint_of(i, p).is_some()))
         .expect("a point seen by all cameras");
-    let (k1, k2) = (scene.keypoint_of(1, point).unwrap(), scene.keypoint_of(2, point).unwrap());
-    let (v1, v2) = (scene.views[1], scene.views[3]);
-    // Image 2 has lens distortion in this scene; pick image 3 instead if so.
-    let (target, kt, vt) = if scene.views[2].camera.has_distortion_terms() {
-        (3, scene.keypoint_of(3, point).unwrap(), v2)
-    } else {
-        (2, k2, scene.views[2])
-    };
+    // The pixel-space epipolar line needs a pinhole target view (cameras 2 and 5 are OPENCV).
+    let target = 3;
+    assert!(!scene.views[target].camera.has_distortion_terms());
+    let (k1, kt) = (scene.keypoint_of(1, point).unwrap(), scene.keypoint_of(target, point).unwrap());
+    let (v1, vt) = (scene.views[1], scene.views[target]);
     let f = fundamental_from_poses(&v1.camera, &v1.pose, &vt.camera, &vt.pose);
     let p1 = scene.pixel(1, k1);
     let line = f * Vector3::new(p1.x, p1.y, 1.0);
@@ -130,6 +138,10 @@ fn an_outlier_on_the_epipolar_line_is_dropped_by_reprojection() {
     scene.shift(target, kt, [dir.x as f32, dir.y as f32]);
 
     let outcome = run(&scene);
+    // The shifted keypoint passes the Sampson check against image 1...
+    let m12 = outcome.matches.iter().find(|m| (m.pair.a, m.pair.b) == (1, target as u32)).unwrap();
+    assert!(m12.verified.iter().any(|v| (v.kp_a, v.kp_b) == (k1 as u32, kt as u32)));
+    // ...so only triangulation can drop it.
     let recovered = outcome
         .points
         .iter()

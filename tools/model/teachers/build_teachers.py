@@ -87,8 +87,18 @@ def build_disk(height: int, width: int, manifest: dict, force: bool) -> None:
                       "sha256": sha256(path), "max_abs_diff_vs_pytorch": errors}
 
 
-def build_global(config: global_teacher.GlobalConfig, manifest: dict, force: bool) -> None:
-    name = f"global-{config.height}x{config.width}.onnx"
+def global_name(preset: str, height: int, width: int) -> str:
+    return f"global-{height}x{width}.onnx" if preset == "gem" else f"global-{preset}-{height}x{width}.onnx"
+
+
+def fitting_pool() -> list[pathlib.Path]:
+    """The training pool less the landmark proxy folders, which stay unseen for validation."""
+    held_out = {p for members in evaluate.validation_groups().values() for p in members}
+    return [p for p in trainpool_images() if p not in held_out]
+
+
+def build_global(preset: str, config: global_teacher.GlobalConfig, manifest: dict, force: bool) -> None:
+    name = global_name(preset, config.height, config.width)
     path = OUTPUT_DIR / name
     recipe = {"opset": OPSET, "config": dataclasses.asdict(config), "rev": 2}
     if not force and path.is_file() and manifest.get(name, {}).get("recipe") == recipe \
@@ -96,7 +106,7 @@ def build_global(config: global_teacher.GlobalConfig, manifest: dict, force: boo
         log(f"{name}: up to date")
         return
     log(f"{name}: fitting and exporting {config}")
-    model = global_teacher.build(config, trainpool_images(), log)
+    model = global_teacher.build(config, fitting_pool(), log)
     global_teacher.export(model, path, config.height, config.width, OPSET)
     graph = onnx_tools.finalize(
         path, f"NetVLAD-style global teacher over torchvision ImageNet MobileNetV2-1.0 (BSD-3) features "
@@ -125,12 +135,17 @@ def build_global(config: global_teacher.GlobalConfig, manifest: dict, force: boo
                       "sha256": sha256(path), "max_abs_diff_vs_pytorch": error}
 
 
+def _size_of(name: str) -> tuple[int, int]:
+    height, width = name.rsplit("-", 1)[1].split(".")[0].split("x")
+    return int(height), int(width)
+
+
 def _pooled_width(config: global_teacher.GlobalConfig) -> int:
     channels = global_teacher.FEATURE_CHANNELS[config.layer]
     return channels * config.clusters if config.pooling == "netvlad" else channels
 
 
-def measure(config_sizes: list[tuple[int, int]], disk_sizes: list[tuple[int, int]], runs: int) -> dict:
+def measure(global_names: list[str], disk_sizes: list[tuple[int, int]], runs: int) -> dict:
     results: dict = {"retrieval": {}, "disk_pairs": {}, "latency_s": {}, "rules": {
         "covisible": f"same scene, optical axes within {evaluate.COVISIBLE_MAX_ANGLE_DEG:g} deg, centres closer "
                      f"than {evaluate.COVISIBLE_MAX_BASELINE:g} x the scene's median viewing distance",
@@ -138,13 +153,21 @@ def measure(config_sizes: list[tuple[int, int]], disk_sizes: list[tuple[int, int
                 f"inlier = Sampson error < {evaluate.INLIER_PX:g} px of the GT F",
     }}
     data = evaluate.retrieval_set()
-    for height, width in config_sizes:
-        name = f"global-{height}x{width}.onnx"
+    groups = evaluate.validation_groups()
+    proxy_views = [p for members in groups.values() for p in members]
+    for name in global_names:
+        height, width = _size_of(name)
         session = onnx_tools.session(OUTPUT_DIR / name, 2)
         q = evaluate.global_descriptors(session, data.queries, height, width)
         r = evaluate.global_descriptors(session, data.references, height, width)
-        results["retrieval"][name] = evaluate.retrieval_metrics(data, q, r)
-        log(f"{name}: {json.dumps({k: v for k, v in results['retrieval'][name].items() if '@' in k})}")
+        metrics = evaluate.retrieval_metrics(data, q, r)
+        proxy = {}
+        for path in proxy_views:
+            image = load_gray(path, height, width)[None, None]
+            proxy[path] = session.run(["global_descriptor"], {"image": image})[0][0]
+        metrics.update(evaluate.validation_metrics(proxy, groups))
+        results["retrieval"][name] = metrics
+        log(f"{name}: {json.dumps({k: round(v, 3) for k, v in metrics.items() if '@' in k or 'mAP' in k})}")
     for height, width in disk_sizes:
         name = f"disk-{height}x{width}.onnx"
         session = onnx_tools.session(OUTPUT_DIR / name, 2)
@@ -152,8 +175,8 @@ def measure(config_sizes: list[tuple[int, int]], disk_sizes: list[tuple[int, int
         results["disk_pairs"][name] = rows
         for row in rows:
             log(f"{name}: {row['pair']}: {row['mutual_matches']} mutual, {100 * row['precision']:.1f} % < 2 px")
-    for name in [f"global-{h}x{w}.onnx" for h, w in config_sizes] + [f"disk-{h}x{w}.onnx" for h, w in disk_sizes]:
-        height, width = (int(v) for v in name.split("-")[1].split(".")[0].split("x"))
+    for name in global_names + [f"disk-{h}x{w}.onnx" for h, w in disk_sizes]:
+        height, width = _size_of(name)
         for threads in (1, 2):
             latency = evaluate.median_latency(onnx_tools.session(OUTPUT_DIR / name, threads), height, width, runs)
             results["latency_s"][f"{name} threads={threads}"] = latency
@@ -168,6 +191,8 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--runs", type=int, default=7, help="timed runs per model and thread count")
     parser.add_argument("--skip-disk", action="store_true")
     parser.add_argument("--skip-global", action="store_true")
+    parser.add_argument("--global-presets", nargs="+", default=["gem"], choices=["gem", "netvlad"],
+                        help="global teachers to build: gem -> global-HxW.onnx, netvlad -> global-netvlad-HxW.onnx")
     args = parser.parse_args(argv)
     torch.set_num_threads(2)
     OUTPUT_DIR.mkdir(parents=True, exist_ok=True)
@@ -178,13 +203,15 @@ def main(argv: list[str]) -> int:
             for height, width in DISK_SIZES:
                 build_disk(height, width, manifest, args.force)
                 MANIFEST.write_text(json.dumps(manifest, indent=1))
-        if not args.skip_global:
+        global_names = []
+        for preset in args.global_presets:
             for height, width in GLOBAL_SIZES:
-                config = dataclasses.replace(global_teacher.GlobalConfig(), height=height, width=width)
-                build_global(config, manifest, args.force)
-                MANIFEST.write_text(json.dumps(manifest, indent=1))
+                global_names.append(global_name(preset, height, width))
+                if not args.skip_global:
+                    build_global(preset, global_teacher.GlobalConfig.preset(preset, height, width), manifest, args.force)
+                    MANIFEST.write_text(json.dumps(manifest, indent=1))
         if args.measure:
-            results = measure(list(GLOBAL_SIZES), list(DISK_SIZES), args.runs)
+            results = measure(global_names, list(DISK_SIZES), args.runs)
             MEASUREMENTS.write_text(json.dumps(results, indent=1))
             log(f"wrote {MEASUREMENTS}")
     except TeacherError as err:

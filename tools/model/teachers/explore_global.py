@@ -63,7 +63,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--layers", type=int, nargs="+", default=list(LAYERS), help="cut layers to score")
-    parser.add_argument("--clusters", type=int, nargs="+", default=[16, 32, 64])
+    parser.add_argument("--clusters", type=int, nargs="*", default=[16, 32, 64])
     parser.add_argument("--no-gem", action="store_true")
     args = parser.parse_args(argv)
     torch.manual_seed(0)

@@ -35,14 +35,24 @@ class GlobalConfig:
 
     height: int = 480
     width: int = 640
-    layer: int = 17
-    clusters: int = 64
-    dims: int = 1024
-    whitening: str = "pca"  # "none" (PCA rotation only), "pca" (full whitening), "shrunk"
-    pooling: str = "netvlad"  # or "gem"
-    kmeans_images: int = 2313
+    layer: int = 18
+    pooling: str = "gem"  # or "netvlad"
+    clusters: int = 0  # NetVLAD only
+    dims: int = 512  # PCA output width; 0 keeps the pooled descriptor as it is
+    whitening: str = "shrunk"  # "none" (PCA rotation only), "pca" (full whitening), "shrunk"
+    kmeans_images: int = 3000  # NetVLAD only: images (all, when fewer) to draw local features from
     kmeans_per_image: int = 64
     seed: int = 0
+
+    @staticmethod
+    def preset(name: str, height: int, width: int) -> "GlobalConfig":
+        """'gem': the shipped teacher, best on the held-out landmark proxy. 'netvlad': the
+        paper-style alternative, best NetVLAD on the evaluation scenes (TEACHERS.md)."""
+        if name == "gem":
+            return GlobalConfig(height=height, width=width)
+        if name == "netvlad":
+            return GlobalConfig(height=height, width=width, layer=17, pooling="netvlad", clusters=64, dims=1024)
+        raise TeacherError(f"unknown global preset {name!r}; use gem or netvlad")
 
     def tag(self) -> str:
         return hashlib.sha1(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:10]
@@ -252,12 +262,16 @@ def _fit(config: GlobalConfig, trainpool: list[pathlib.Path], log) -> dict[str, 
     """Cluster centres, sharpness and projection, from one pass over the pool and its mirrors."""
     runner = BackboneRunner(config.layer, config.height, config.width)
     generator = torch.Generator().manual_seed(config.seed)
-    log(f"  backbone maps of {len(trainpool)} trainpool images and their mirrors")
-    maps = [m.half() for m in runner.maps(trainpool, flip=False, log=log)]
-    if config.dims > 0:
-        maps += [m.half() for m in runner.maps(trainpool, flip=True, log=log)]
+    passes = (False, True) if config.dims > 0 else (False,)
+    log(f"  backbone maps of {len(trainpool)} trainpool images" + (" and their mirrors" if config.dims > 0 else ""))
     fitted: dict[str, torch.Tensor] = {}
-    if config.pooling == "netvlad":
+    if config.pooling == "gem":
+        # Pooling needs nothing fitted: pool while streaming instead of holding the maps.
+        pooling = _pooling(config, fitted)
+        with torch.no_grad():
+            descriptors = torch.cat([pooling(m) for flip in passes for m in runner.maps(trainpool, flip, log)])
+    else:
+        maps = [m.half() for flip in passes for m in runner.maps(trainpool, flip, log)]
         kmeans_maps = _subset(maps[: len(trainpool)], config.kmeans_images, config.seed)
         samples = torch.cat([sample_locals(m, config.kmeans_per_image, generator) for m in kmeans_maps])
         log(f"  k-means: {samples.shape[0]} local features of width {samples.shape[1]} -> {config.clusters}")
@@ -265,11 +279,11 @@ def _fit(config: GlobalConfig, trainpool: list[pathlib.Path], log) -> dict[str, 
         fitted["centres"] = centres
         fitted["alpha"] = torch.tensor(assignment_sharpness(samples, centres))
         log(f"  soft-assignment alpha = {float(fitted['alpha']):.2f}")
-    pooling = _pooling(config, fitted)
-    if config.dims > 0:
-        log(f"  PCA ({config.whitening}) to {config.dims} from {len(maps)} pooled descriptors")
+        pooling = _pooling(config, fitted)
         with torch.no_grad():
             descriptors = torch.cat([pooling(m.float()) for m in maps])
+    if config.dims > 0:
+        log(f"  PCA ({config.whitening}) to {config.dims} from {len(descriptors)} pooled descriptors")
         projection = fit_projection(descriptors, config.dims, config.whitening)
         fitted["mean"] = projection.mean[0]
         fitted["matrix"] = projection.matrix

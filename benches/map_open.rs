@@ -1,5 +1,7 @@
 //! Opening a map, for synthetic HF-Net-sized maps (256-d f16 descriptors, 500 observations
-//! per image) of 1 MB and 16 MB, plus 256 MB and 1 GB with `HFLOC_BENCH_LARGE=1`. The page
+//! per image, 4096-d global descriptors reduced to 1024; below 64 MB, where that 16 MB PCA
+//! basis would be most of the file, 1024-d reduced to 64) of 1 MB, 16 MB and 64 MB, plus 256 MB and
+//! 1 GB with `HFLOC_BENCH_LARGE=1`. The page
 //! cache is warm (the file was just written), which is the cost of every boot after the
 //! first; a cold first read is bounded by the storage's sequential bandwidth instead.
 //!
@@ -20,7 +22,7 @@ use hfloc_map::map::{DescriptorEncoding, Map, MapView, OpenOptions, write_map};
 use hfloc_map::synthetic::{SyntheticSpec, synthetic_map};
 use memmap2::Mmap;
 
-const DEFAULT_MB: &[u64] = &[1, 16];
+const DEFAULT_MB: &[u64] = &[1, 16, 64];
 const LARGE_MB: &[u64] = &[256, 1024];
 const PAYLOAD_ALIGN: usize = 16;
 
@@ -46,6 +48,17 @@ impl AlignedCopy {
     }
 }
 
+/// A spec whose file is about `bytes` long.
+fn spec_of_size(bytes: u64) -> SyntheticSpec {
+    let (global, reduced) = if bytes >= 64 << 20 { (4096u32, 1024u32) } else { (1024, 64) };
+    let pca_bytes = u64::from(global) * u64::from(reduced) * 4;
+    SyntheticSpec {
+        global_desc_dim: global,
+        reduced_global_dim: reduced,
+        ..SyntheticSpec::hfnet_sized(bytes.saturating_sub(pca_bytes), DescriptorEncoding::F16)
+    }
+}
+
 fn mmap_only(path: &Path) -> std::io::Result<usize> {
     let file = File::open(path)?;
     // SAFETY: read-only private mapping of a file this process wrote and nobody modifies
@@ -56,7 +69,7 @@ fn mmap_only(path: &Path) -> std::io::Result<usize> {
 
 fn bench_size(group: &mut BenchmarkGroup<'_, WallTime>, dir: &Path, mb: u64) -> Result<(), support::FixtureError> {
     let path = dir.join(format!("synthetic-{mb}MB.hfmap"));
-    write_map(&path, &synthetic_map(&SyntheticSpec::hfnet_sized(mb << 20, DescriptorEncoding::F16)))?;
+    write_map(&path, &synthetic_map(&spec_of_size(mb << 20)))?;
     let len = std::fs::metadata(&path).map_err(|source| support::FixtureError::Io { path: path.clone(), source })?.len();
     let copy = AlignedCopy::read(&path)?;
     let label = format!("{mb}MB");

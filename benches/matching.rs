@@ -3,6 +3,9 @@
 //! landmark-aware ratio test (0.9). Observations come four per 3D point, each a noisy copy
 //! of its point's descriptor, and every query has a true point, so the ratio test sees
 //! both same-point and different-point neighbour pairs.
+//!
+//! 100k rows take tens of seconds a call on the 2-core x86 dev machine, so that size runs
+//! only with `HFLOC_BENCH_LARGE=1`.
 
 use std::time::Duration;
 
@@ -12,7 +15,8 @@ use hfloc_core::matching::{DEFAULT_TILE_ROWS, DbDescriptors, LandmarkMatcher, Ma
 
 const QUERIES: usize = 2_000;
 const DIM: usize = 256;
-const ROWS: &[usize] = &[1_000, 10_000, 100_000];
+const ROWS: &[usize] = &[1_000, 10_000];
+const LARGE_ROWS: &[usize] = &[100_000];
 const RATIO: f32 = 0.9;
 
 fn matching(c: &mut Criterion) {
@@ -22,12 +26,18 @@ fn matching(c: &mut Criterion) {
     };
     let mut matches = MatchBuffer::with_capacity(QUERIES);
     let mut group = c.benchmark_group("matching");
-    for &rows in support::sizes(ROWS) {
+    let mut sizes = support::sizes(ROWS).to_vec();
+    if support::measuring() && support::large() {
+        sizes.extend_from_slice(LARGE_ROWS);
+    } else if support::measuring() {
+        support::skip("matching/100000", "set HFLOC_BENCH_LARGE=1 (tens of seconds a call)");
+    }
+    for rows in sizes {
         let obs = support::observations(rows, DIM, 4, QUERIES, 31 + rows as u64);
         let f16 = support::to_f16(&obs.db);
         let (i8_data, scale) = support::quantise_i8(&obs.db);
-        if rows >= 100_000 {
-            // About a second per call here: fixed iteration counts, a longer budget.
+        if rows >= 10_000 {
+            // Seconds per call here: fixed iteration counts, a longer budget.
             group.sampling_mode(SamplingMode::Flat).measurement_time(Duration::from_secs(10));
         }
         group.throughput(Throughput::Elements((rows * QUERIES) as u64));

@@ -14,6 +14,9 @@ use nalgebra::{UnitQuaternion, Vector3};
 
 const CORRESPONDENCES: usize = 1_000;
 
+/// Three bearings and their three world points.
+type MinimalProblem = ([Vector3<f64>; 3], [Vector3<f64>; 3]);
+
 fn to_vector(p: &[f32; 3]) -> Vector3<f64> {
     Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]))
 }
@@ -23,7 +26,7 @@ fn p3p(c: &mut Criterion) {
         Ok(s) => s,
         Err(e) => return support::skip("pnp/p3p", e),
     };
-    let problems: Vec<([Vector3<f64>; 3], [Vector3<f64>; 3])> = (0..1024)
+    let problems: Vec<MinimalProblem> = (0..1024)
         .map(|k| {
             let idx = [3 * k, 3 * k + 1, 3 * k + 2];
             let bearing = |i: usize| {
@@ -35,7 +38,8 @@ fn p3p(c: &mut Criterion) {
         .collect();
     let mut out = heapless::Vec::new();
     let mut next = 0usize;
-    c.bench_function("pnp/lambda_twist", |b| {
+    let mut group = c.benchmark_group("pnp");
+    group.bench_function("lambda_twist", |b| {
         b.iter(|| {
             next = (next + 1) % problems.len();
             let (bearings, points) = &problems[next];
@@ -43,6 +47,7 @@ fn p3p(c: &mut Criterion) {
             out.len()
         });
     });
+    group.finish();
 }
 
 fn ransac(c: &mut Criterion) {
@@ -88,9 +93,11 @@ fn refine(c: &mut Criterion) {
     let nudge = Pose::new(UnitQuaternion::from_euler_angles(0.0, 1f64.to_radians(), 0.0), Vector3::new(0.1, 0.0, 0.0));
     let initial = nudge * scene.truth;
     let config = RefineConfig::default();
-    c.bench_function(format!("pnp/refine_{CORRESPONDENCES}_inliers"), |b| {
+    let mut group = c.benchmark_group("pnp");
+    group.bench_function(format!("refine_{CORRESPONDENCES}_inliers"), |b| {
         b.iter(|| refine_pose(&scene.camera, &initial, &scene.keypoints, &scene.points, &scene.inlier, &config));
     });
+    group.finish();
 }
 
 criterion_group! {

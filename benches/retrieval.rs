@@ -23,7 +23,7 @@ fn project(c: &mut Criterion) {
     let query = support::unit_rows(&mut rng, 1, GLOBAL_DIM);
     let mut reduced = vec![0.0f32; REDUCED_DIM];
     let mut group = c.benchmark_group("retrieval");
-    group.bench_function(format!("pca_project/{GLOBAL_DIM}_to_{REDUCED_DIM}"), |b| {
+    group.bench_function(BenchmarkId::new("pca_project", format!("{GLOBAL_DIM}_to_{REDUCED_DIM}")), |b| {
         b.iter(|| pca.project(&query, &mut reduced));
     });
     group.finish();

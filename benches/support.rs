@@ -291,7 +291,7 @@ pub struct MapShapeSpec {
 /// per-image observations.
 pub fn assemble_map(spec: MapShapeSpec, images: &[ImageObservations]) -> Result<MapData, FixtureError> {
     let global_dim = spec.pca_mean.len();
-    let reduced = if global_dim == 0 { 0 } else { spec.pca_basis.len() / global_dim };
+    let reduced = spec.pca_basis.len().checked_div(global_dim).unwrap_or(0);
     let n_points = spec.points_xyz.len();
     let mut point_images: Vec<Vec<u32>> = vec![Vec::new(); n_points];
     let mut map_images = Vec::with_capacity(images.len());

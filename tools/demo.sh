@@ -22,9 +22,6 @@ global_model=build/models/teachers/global-480x640.onnx
 out=build/demo
 mkdir -p "$out"
 
-log "features of the bundled images"
-"$bin/hfloc" features --model "$local_model" --global-model "$global_model" "${size[@]}" --image "$scene"/images/*.jpg
-
 log "compiling the map from $scene/references.txt"
 "$bin/hfmap" build --dataset "$scene" --model "$local_model" --global-model "$global_model" "${size[@]}" --out "$out/fountain-P11.hfmap"
 "$bin/hfmap" info "$out/fountain-P11.hfmap"

@@ -2,7 +2,13 @@
 # The same ONNX models under onnxruntime and under tract, back to back on this machine,
 # single-thread and all cores; prints median milliseconds per run and the ratio tract/ort.
 #
-#   bash benches/peers/inference.sh [MODEL.onnx ...]     (default: the 640x480 test models)
+#   bash benches/peers/inference.sh [MODEL.onnx ...]
+#
+# Default models: the HF-Net-architecture test models (fp32, int8) at 640x480 and 320x240,
+# and the DISK teacher at 320x240 when build/models/teachers/ has it (DISK at 640x480 runs
+# about 5 s a run: name build/models/teachers/disk-480x640.onnx explicitly). REPEAT (default
+# 10) runs per configuration, after one warm-up. Only local-feature models can be timed on
+# the tract side (`hfloc features`); tract_ms is local inference alone, as ort_ms is.
 #
 # Needs `bash tools/setup.sh` (venv with onnxruntime) and `cargo build --workspace`.
 set -euo pipefail
@@ -19,12 +25,16 @@ if [ ${#models[@]} -eq 0 ]; then
     "$python" tools/model/export_test_model.py --seed 0 --height 480 --width 640 --global-dim 1024 --out "$dir" >&2
   fi
   models=("$dir/hfnet-test-fp32.onnx" "$dir/hfnet-test-int8.onnx")
+  for extra in build/models/test/hfnet-test-fp32.onnx build/models/test/hfnet-test-int8.onnx \
+    build/models/teachers/disk-240x320.onnx; do
+    if [ -s "$extra" ]; then models+=("$extra"); fi
+  done
 fi
 threads_all=$(nproc)
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 
-printf '%-34s %7s %10s %10s %8s\n' model threads ort_ms tract_ms tract/ort
+printf '%-34s %9s %7s %10s %10s %8s\n' model input threads ort_ms tract_ms tract/ort
 for model in "${models[@]}"; do
   size=$("$python" -c "import onnx,sys; d=onnx.load(sys.argv[1], load_external_data=False).graph.input[0].type.tensor_type.shape.dim; print(d[2].dim_value, d[3].dim_value)" "$model")
   read -r h w <<<"$size"
@@ -35,6 +45,6 @@ for model in "${models[@]}"; do
     tract=$("$hfloc" features --model "$model" --width "$w" --height "$h" --threads "$threads" --repeat "$repeat" \
       --image "$image" 2>/dev/null | awk 'NR==2 {print $6}')
     ratio=$(awk -v a="$tract" -v b="$ort" 'BEGIN {printf "%.2f", a / b}')
-    printf '%-34s %7s %10.1f %10.1f %8s\n' "$(basename "$model")" "$threads" "$ort" "$tract" "$ratio"
+    printf '%-34s %9s %7s %10.1f %10.1f %8s\n' "$(basename "$model")" "${w}x${h}" "$threads" "$ort" "$tract" "$ratio"
   done
 done

@@ -138,16 +138,26 @@ impl KeypointDetector {
 fn cells_to_probabilities(raw: &[f32], cells_h: usize, cells_w: usize, probs: &mut [f32]) {
     let plane = cells_h * cells_w;
     let width = cells_w * CELL;
+    let mut e = [0.0f32; 65];
     for cy in 0..cells_h {
         for cx in 0..cells_w {
             let cell = cy * cells_w + cx;
-            let logit = |c: usize| raw[c * plane + cell];
-            let max = (0..65).map(logit).fold(f32::NEG_INFINITY, f32::max);
-            let total: f32 = (0..65).map(|c| (logit(c) - max).exp()).sum();
+            let mut max = f32::NEG_INFINITY;
+            for (c, v) in e.iter_mut().enumerate() {
+                *v = raw[c * plane + cell];
+                max = max.max(*v);
+            }
+            let mut total = 0.0f32;
+            for v in &mut e {
+                *v = (*v - max).exp();
+                total += *v;
+            }
             let inv = 1.0 / total;
-            for c in 0..64 {
-                let (dy, dx) = (c / CELL, c % CELL);
-                probs[(cy * CELL + dy) * width + cx * CELL + dx] = (logit(c) - max).exp() * inv;
+            for dy in 0..CELL {
+                let row = &mut probs[(cy * CELL + dy) * width + cx * CELL..][..CELL];
+                for (dx, p) in row.iter_mut().enumerate() {
+                    *p = e[dy * CELL + dx] * inv;
+                }
             }
         }
     }

@@ -37,9 +37,19 @@ fn u32_of(what: &'static str, count: usize) -> Result<u32, BuildError> {
 
 /// Int8 encoding with one per-map scale: the largest magnitude maps to ±127.
 pub fn quantize_i8(values: &[f32]) -> (Vec<i8>, f32) {
-    let max_abs = values.iter().fold(0.0f32, |m, v| if v.is_finite() { m.max(v.abs()) } else { m });
-    let scale = if max_abs > 0.0 { max_abs / 127.0 } else { 1.0 / 127.0 };
-    let data = values.iter().map(|v| (v / scale).round().clamp(-127.0, 127.0) as i8).collect();
+    let max_abs = values.iter().fold(
+        0.0f32,
+        |m, v| if v.is_finite() { m.max(v.abs()) } else { m },
+    );
+    let scale = if max_abs > 0.0 {
+        max_abs / 127.0
+    } else {
+        1.0 / 127.0
+    };
+    let data = values
+        .iter()
+        .map(|v| (v / scale).round().clamp(-127.0, 127.0) as i8)
+        .collect();
     (data, scale)
 }
 
@@ -63,30 +73,53 @@ pub fn assemble_map(
         });
     }
     if features.global_dim == 0 {
-        return Err(BuildError::NoGlobalDescriptor { identity: identity.name.clone() });
+        return Err(BuildError::NoGlobalDescriptor {
+            identity: identity.name.clone(),
+        });
     }
     let dim = features.dim;
     for (image, f) in references.images.iter().zip(&features.images) {
         let checks = [
             ("global descriptor", f.global.len(), features.global_dim),
-            ("local descriptors", f.descriptors.len(), f.keypoints.len() * dim),
+            (
+                "local descriptors",
+                f.descriptors.len(),
+                f.keypoints.len() * dim,
+            ),
         ];
         for (what, got, expected) in checks {
             if got != expected {
-                return Err(BuildError::FeatureShape { name: image.name.clone(), what, got, expected });
+                return Err(BuildError::FeatureShape {
+                    name: image.name.clone(),
+                    what,
+                    got,
+                    expected,
+                });
             }
         }
     }
 
     // Retrieval: PCA learned on the references themselves.
     let globals = features.stacked_globals();
-    let pca = fit_pca(&globals, n_images, features.global_dim, max_pca_dim)
-        .map_err(|source| BuildError::Pca { images: n_images, source })?;
-    let projector = pca.as_pca().map_err(|source| BuildError::Pca { images: n_images, source })?;
+    let pca = fit_pca(&globals, n_images, features.global_dim, max_pca_dim).map_err(|source| {
+        BuildError::Pca {
+            images: n_images,
+            source,
+        }
+    })?;
+    let projector = pca.as_pca().map_err(|source| BuildError::Pca {
+        images: n_images,
+        source,
+    })?;
     let mut reduced = vec![0.0f32; pca.out_dim];
     let mut global_descriptors = Vec::with_capacity(n_images * pca.out_dim);
     for row in globals.chunks_exact(features.global_dim) {
-        projector.project(row, &mut reduced).map_err(|source| BuildError::Pca { images: n_images, source })?;
+        projector
+            .project(row, &mut reduced)
+            .map_err(|source| BuildError::Pca {
+                images: n_images,
+                source,
+            })?;
         global_descriptors.extend(reduced.iter().map(|&v| f16::from_f32(v)));
     }
 
@@ -107,7 +140,10 @@ pub fn assemble_map(
             point_image_indices.push(image);
             per_image
                 .get_mut(image as usize)
-                .ok_or(BuildError::TooMany { what: "image index of an observation", count: image as usize })?
+                .ok_or(BuildError::TooMany {
+                    what: "image index of an observation",
+                    count: image as usize,
+                })?
                 .push((kp, id));
         }
         point_image_offsets.push(u32_of("observations", point_image_indices.len())?);
@@ -118,12 +154,20 @@ pub fn assemble_map(
     let mut obs_xy = Vec::with_capacity(n_obs);
     let mut desc = Vec::with_capacity(n_obs * dim);
     let mut images = Vec::with_capacity(n_images);
-    for ((reference, f), observations) in references.images.iter().zip(&features.images).zip(&mut per_image) {
+    for ((reference, f), observations) in references
+        .images
+        .iter()
+        .zip(&features.images)
+        .zip(&mut per_image)
+    {
         observations.sort_unstable();
         let obs_start = u32_of("observations", obs_point.len())?;
         for &(kp, point) in observations.iter() {
             let k = kp as usize;
-            let (Some(xy), Some(row)) = (f.keypoints.get(k), f.descriptors.get(k * dim..(k + 1) * dim)) else {
+            let (Some(xy), Some(row)) = (
+                f.keypoints.get(k),
+                f.descriptors.get(k * dim..(k + 1) * dim),
+            ) else {
                 return Err(BuildError::FeatureShape {
                     name: reference.name.clone(),
                     what: "keypoint index of an observation",
@@ -145,7 +189,9 @@ pub fn assemble_map(
         });
     }
     let obs_desc = match encoding {
-        DescriptorEncoding::F16 => ObsDescriptors::F16(desc.iter().map(|&v| f16::from_f32(v)).collect()),
+        DescriptorEncoding::F16 => {
+            ObsDescriptors::F16(desc.iter().map(|&v| f16::from_f32(v)).collect())
+        }
         DescriptorEncoding::I8 => {
             let (data, scale) = quantize_i8(&desc);
             ObsDescriptors::I8 { data, scale }
@@ -193,7 +239,12 @@ mod tests {
         let camera = Camera::from_colmap("PINHOLE", 64, 48, &[50.0, 50.0, 32.0, 24.0]).unwrap();
         ReferenceSet {
             scenes: vec!["s".into()],
-            cameras: vec![MapCamera { model: "PINHOLE".into(), width: 64, height: 48, params: vec![50.0, 50.0, 32.0, 24.0] }],
+            cameras: vec![MapCamera {
+                model: "PINHOLE".into(),
+                width: 64,
+                height: 48,
+                params: vec![50.0, 50.0, 32.0, 24.0],
+            }],
             images: (0..n)
                 .map(|i| ReferenceImage {
                     name: format!("{i}.png"),
@@ -203,7 +254,11 @@ mod tests {
                     colmap_camera_id: 1,
                     qvec: [1.0, 0.0, 0.0, 0.0],
                     tvec: [i as f64, 0.0, 0.0],
-                    view: View { camera, pose: Pose::identity(), scene: 0 },
+                    view: View {
+                        camera,
+                        pose: Pose::identity(),
+                        scene: 0,
+                    },
                 })
                 .collect(),
             model_points: 0,
@@ -225,17 +280,38 @@ mod tests {
     }
 
     fn point(observations: Vec<(u32, u32)>) -> TriangulatedPoint {
-        TriangulatedPoint { xyz: Vector3::new(0.0, 0.0, 1.0), observations, mean_reprojection_px: 0.0, angle_deg: 5.0 }
+        TriangulatedPoint {
+            xyz: Vector3::new(0.0, 0.0, 1.0),
+            observations,
+            mean_reprojection_px: 0.0,
+            angle_deg: 5.0,
+        }
     }
 
     fn identity() -> ModelIdentity {
-        ModelIdentity { name: "m.onnx:0".into(), xxh3: 7, input_width: 64, input_height: 48 }
+        ModelIdentity {
+            name: "m.onnx:0".into(),
+            xxh3: 7,
+            input_width: 64,
+            input_height: 48,
+        }
     }
 
     #[test]
     fn map_contents_validate_and_keep_points_by_first_observation() {
-        let points = vec![point(vec![(1, 2), (2, 0)]), point(vec![(0, 1), (1, 0), (2, 2)])];
-        let data = assemble_map(&references(3), &features(3), &points, &identity(), DescriptorEncoding::F16, 1024).unwrap();
+        let points = vec![
+            point(vec![(1, 2), (2, 0)]),
+            point(vec![(0, 1), (1, 0), (2, 2)]),
+        ];
+        let data = assemble_map(
+            &references(3),
+            &features(3),
+            &points,
+            &identity(),
+            DescriptorEncoding::F16,
+            1024,
+        )
+        .unwrap();
         data.validate().unwrap();
         assert_eq!(data.point_image_indices, vec![0, 1, 2, 1, 2]);
         assert_eq!(data.point_image_offsets, vec![0, 3, 5]);
@@ -258,7 +334,15 @@ mod tests {
             assert!((f32::from(*q) * scale - v).abs() <= scale * 0.5 + 1e-7);
         }
         let points = vec![point(vec![(0, 0), (1, 0)])];
-        let map = assemble_map(&references(2), &features(2), &points, &identity(), DescriptorEncoding::I8, 8).unwrap();
+        let map = assemble_map(
+            &references(2),
+            &features(2),
+            &points,
+            &identity(),
+            DescriptorEncoding::I8,
+            8,
+        )
+        .unwrap();
         map.validate().unwrap();
         assert_eq!(map.obs_desc.encoding(), DescriptorEncoding::I8);
     }
@@ -268,13 +352,29 @@ mod tests {
         let mut f = features(2);
         f.global_dim = 0;
         f.images.iter_mut().for_each(|i| i.global.clear());
-        let e = assemble_map(&references(2), &f, &[], &identity(), DescriptorEncoding::F16, 8).unwrap_err();
+        let e = assemble_map(
+            &references(2),
+            &f,
+            &[],
+            &identity(),
+            DescriptorEncoding::F16,
+            8,
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("--global-model"), "{e}");
     }
 
     #[test]
     fn a_single_reference_cannot_train_the_pca() {
-        let e = assemble_map(&references(1), &features(1), &[], &identity(), DescriptorEncoding::F16, 8).unwrap_err();
+        let e = assemble_map(
+            &references(1),
+            &features(1),
+            &[],
+            &identity(),
+            DescriptorEncoding::F16,
+            8,
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("PCA"), "{e}");
     }
 }

@@ -21,7 +21,11 @@ pub enum BuildError {
         source: std::io::Error,
     },
     #[error("reference list {}: image {name:?} is not in the COLMAP model {}", list.display(), model.display())]
-    UnknownReference { list: PathBuf, name: String, model: PathBuf },
+    UnknownReference {
+        list: PathBuf,
+        name: String,
+        model: PathBuf,
+    },
     #[error("reference list {}: image {name:?} is listed twice", list.display())]
     DuplicateReference { list: PathBuf, name: String },
     #[error("{}: no reference images (the model or the reference list is empty)", source_dir.display())]
@@ -49,7 +53,11 @@ pub enum BuildError {
         source: CameraError,
     },
     #[error("{}: image {name:?} refers to camera {camera_id}, which the model does not define", model.display())]
-    MissingCamera { model: PathBuf, name: String, camera_id: u32 },
+    MissingCamera {
+        model: PathBuf,
+        name: String,
+        camera_id: u32,
+    },
     #[error("{}: image {name:?} has an invalid pose: {source}", model.display())]
     Pose {
         model: PathBuf,
@@ -58,7 +66,11 @@ pub enum BuildError {
         source: PoseError,
     },
     #[error("two datasets are both named {name:?} ({} and {}); image names in a joint map would collide", first.display(), second.display())]
-    DuplicateSceneName { name: String, first: PathBuf, second: PathBuf },
+    DuplicateSceneName {
+        name: String,
+        first: PathBuf,
+        second: PathBuf,
+    },
     #[error("dataset {}: cannot name it (the path has no final component)", dir.display())]
     UnnamedScene { dir: PathBuf },
     #[error(transparent)]
@@ -75,7 +87,12 @@ pub enum BuildError {
     )]
     NoGlobalDescriptor { identity: String },
     #[error("image {name:?}: {what} has {got} values, expected {expected}")]
-    FeatureShape { name: String, what: &'static str, got: usize, expected: usize },
+    FeatureShape {
+        name: String,
+        what: &'static str,
+        got: usize,
+        expected: usize,
+    },
     #[error("matching images {a:?} and {b:?}: {source}")]
     Matching {
         a: String,
@@ -92,7 +109,11 @@ pub enum BuildError {
     #[error("{what} does not fit the map format's u32 indices ({count})")]
     TooMany { what: &'static str, count: usize },
     #[error("invalid parameter {name} = {value}: {why}")]
-    InvalidParameter { name: &'static str, value: String, why: &'static str },
+    InvalidParameter {
+        name: &'static str,
+        value: String,
+        why: &'static str,
+    },
     #[error("writing map {}: {source}", path.display())]
     WriteMap {
         path: PathBuf,
@@ -107,6 +128,9 @@ pub enum BuildError {
 
 impl BuildError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        BuildError::Io { path: path.into(), source }
+        BuildError::Io {
+            path: path.into(),
+            source,
+        }
     }
 }

@@ -50,7 +50,10 @@ impl FeatureSet {
 
     /// Global descriptors stacked row-major, `images × global_dim`.
     pub fn stacked_globals(&self) -> Vec<f32> {
-        self.images.iter().flat_map(|f| f.global.iter().copied()).collect()
+        self.images
+            .iter()
+            .flat_map(|f| f.global.iter().copied())
+            .collect()
     }
 }
 
@@ -70,7 +73,11 @@ impl ExtractorSpec {
     fn load(&self) -> Result<FeatureExtractor, BuildError> {
         let single = |c: ModelConfig| ModelConfig { threads: 1, ..c };
         let (local, global) = (single(self.local), single(self.global));
-        let models = ModelSet::load(&self.model, &local, self.global_model.as_deref().map(|p| (p, &global)))?;
+        let models = ModelSet::load(
+            &self.model,
+            &local,
+            self.global_model.as_deref().map(|p| (p, &global)),
+        )?;
         Ok(FeatureExtractor::new(models, self.detector)?)
     }
 
@@ -88,7 +95,9 @@ fn hash_file(path: &Path, hasher: &mut Xxh3Default) -> Result<(), BuildError> {
     let mut file = std::fs::File::open(path).map_err(|e| BuildError::io(path, e))?;
     let mut buffer = vec![0u8; 1 << 20];
     loop {
-        let n = file.read(&mut buffer).map_err(|e| BuildError::io(path, e))?;
+        let n = file
+            .read(&mut buffer)
+            .map_err(|e| BuildError::io(path, e))?;
         if n == 0 {
             return Ok(());
         }
@@ -129,16 +138,26 @@ pub fn extract_all(
         let buffer = extractor.new_features();
         Ok(Worker { extractor, buffer })
     });
-    let workers: Vec<Mutex<Worker>> = loaded.into_iter().map(|w| w.map(Mutex::new)).collect::<Result<_, _>>()?;
-    let first = workers
-        .first()
-        .and_then(|w| w.lock().ok())
-        .map(|w| (w.extractor.dim(), w.extractor.global_dim(), w.extractor.models().identity()));
+    let workers: Vec<Mutex<Worker>> = loaded
+        .into_iter()
+        .map(|w| w.map(Mutex::new))
+        .collect::<Result<_, _>>()?;
+    let first = workers.first().and_then(|w| w.lock().ok()).map(|w| {
+        (
+            w.extractor.dim(),
+            w.extractor.global_dim(),
+            w.extractor.models().identity(),
+        )
+    });
     let Some((dim, global_dim, model_identity)) = first else {
-        return Err(BuildError::ThreadPool("the worker pool has no threads".into()));
+        return Err(BuildError::ThreadPool(
+            "the worker pool has no threads".into(),
+        ));
     };
     if require_global && global_dim == 0 {
-        return Err(BuildError::NoGlobalDescriptor { identity: model_identity });
+        return Err(BuildError::NoGlobalDescriptor {
+            identity: model_identity,
+        });
     }
     log::info!(
         "extracting features of {} images on {} threads with {model_identity} (D = {dim}, G = {global_dim})",
@@ -151,10 +170,13 @@ pub fn extract_all(
             .map(|image| {
                 // Decode before taking the extractor: a decoder that uses rayon could run
                 // another image's task on this thread while it waits.
-                let gray = load_gray(&image.path)
-                    .map_err(|source| BuildError::Extraction { name: image.name.clone(), source })?;
+                let gray = load_gray(&image.path).map_err(|source| BuildError::Extraction {
+                    name: image.name.clone(),
+                    source,
+                })?;
                 if let Some(camera) = cameras.get(image.camera as usize)
-                    && (gray.width != camera.width as usize || gray.height != camera.height as usize)
+                    && (gray.width != camera.width as usize
+                        || gray.height != camera.height as usize)
                 {
                     return Err(BuildError::ImageSizeMismatch {
                         name: image.name.clone(),
@@ -166,14 +188,19 @@ pub fn extract_all(
                         camera_height: camera.height,
                     });
                 }
-                let slot = rayon::current_thread_index().unwrap_or(0).min(workers.len() - 1);
+                let slot = rayon::current_thread_index()
+                    .unwrap_or(0)
+                    .min(workers.len() - 1);
                 let mut guard = workers[slot]
                     .lock()
                     .map_err(|_| BuildError::ThreadPool("a feature extractor panicked".into()))?;
                 let Worker { extractor, buffer } = &mut *guard;
                 extractor
                     .extract(&gray.pixels, gray.width, gray.height, gray.width, buffer)
-                    .map_err(|source| BuildError::Extraction { name: image.name.clone(), source })?;
+                    .map_err(|source| BuildError::Extraction {
+                        name: image.name.clone(),
+                        source,
+                    })?;
                 let features = ImageFeatures {
                     keypoints: buffer.keypoints.clone(),
                     descriptors: buffer.descriptors.clone(),
@@ -187,7 +214,11 @@ pub fn extract_all(
     });
     let images = results.into_iter().collect::<Result<Vec<_>, _>>()?;
     Ok(Extraction {
-        features: FeatureSet { dim, global_dim, images },
+        features: FeatureSet {
+            dim,
+            global_dim,
+            images,
+        },
         model_identity,
         seconds: start.elapsed().as_secs_f64(),
     })

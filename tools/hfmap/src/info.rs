@@ -36,7 +36,11 @@ pub fn render_info(
     let params = map.params();
     let ratio = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
     // Writing to a String cannot fail; the results are ignored on purpose.
-    let _ = writeln!(out, "map                      {title} ({})", human_bytes(stats.file_len));
+    let _ = writeln!(
+        out,
+        "map                      {title} ({})",
+        human_bytes(stats.file_len)
+    );
     let _ = writeln!(
         out,
         "model                    {} (xxh3 {:016x}), input {}x{}",
@@ -63,7 +67,11 @@ pub fn render_info(
         "keypoints per image      {:.1} (observations per image; min {}, max {})",
         stats.mean_obs_per_image, stats.min_obs_per_image, stats.max_obs_per_image
     );
-    let _ = writeln!(out, "mean track length        {:.2}", stats.mean_track_length);
+    let _ = writeln!(
+        out,
+        "mean track length        {:.2}",
+        stats.mean_track_length
+    );
     let extracted: Option<usize> = report
         .filter(|r| r.images.len() == stats.n_images)
         .map(|r| r.images.iter().map(|i| i.keypoints).sum());
@@ -118,10 +126,17 @@ pub fn render_info(
     }
     let _ = writeln!(out, "  {:<22} {:>12}", "total", human_bytes(total));
     if per_image {
-        let _ = writeln!(out, "\n{:<40} {:>6} {:>12} {:>10} {:>7}", "image", "camera", "observations", "keypoints", "ratio");
+        let _ = writeln!(
+            out,
+            "\n{:<40} {:>6} {:>12} {:>10} {:>7}",
+            "image", "camera", "observations", "keypoints", "ratio"
+        );
         for (index, image) in map.images().iter().enumerate() {
             let obs = image.obs_range().len();
-            let kps = report.and_then(|r| r.images.get(index)).filter(|i| i.name == image.name()).map(|i| i.keypoints);
+            let kps = report
+                .and_then(|r| r.images.get(index))
+                .filter(|i| i.name == image.name())
+                .map(|i| i.keypoints);
             let (kps_text, ratio_text) = match kps {
                 Some(k) => (k.to_string(), format!("{:.3}", ratio(obs, k))),
                 None => ("n/a".into(), "n/a".into()),

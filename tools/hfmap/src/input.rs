@@ -37,7 +37,9 @@ impl SceneSource {
         let name = dir
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
-            .ok_or_else(|| BuildError::UnnamedScene { dir: dir.to_path_buf() })?;
+            .ok_or_else(|| BuildError::UnnamedScene {
+                dir: dir.to_path_buf(),
+            })?;
         let references = dir.join(DATASET_REFERENCES);
         Ok(SceneSource {
             name,
@@ -88,9 +90,8 @@ pub fn load_references(sources: &[SceneSource]) -> Result<ReferenceSet, BuildErr
     let prefix = sources.len() > 1;
     let mut seen_names: BTreeMap<&str, &Path> = BTreeMap::new();
     for source in sources {
-        if let Some(first) = seen_names.insert(&source.name, &source.colmap_dir)
-            && prefix
-        {
+        // Names prefix image names in a joint map, so they must be unique.
+        if let Some(first) = seen_names.insert(&source.name, &source.colmap_dir) {
             return Err(BuildError::DuplicateSceneName {
                 name: source.name.clone(),
                 first: first.to_path_buf(),
@@ -98,34 +99,63 @@ pub fn load_references(sources: &[SceneSource]) -> Result<ReferenceSet, BuildErr
             });
         }
     }
-    let mut set = ReferenceSet { scenes: Vec::new(), cameras: Vec::new(), images: Vec::new(), model_points: 0 };
+    let mut set = ReferenceSet {
+        scenes: Vec::new(),
+        cameras: Vec::new(),
+        images: Vec::new(),
+        model_points: 0,
+    };
     for (scene_index, source) in sources.iter().enumerate() {
-        let scene = u32::try_from(scene_index)
-            .map_err(|_| BuildError::TooMany { what: "scenes", count: sources.len() })?;
+        let scene = u32::try_from(scene_index).map_err(|_| BuildError::TooMany {
+            what: "scenes",
+            count: sources.len(),
+        })?;
         load_scene(source, scene, prefix, &mut set)?;
         set.scenes.push(source.name.clone());
     }
     Ok(set)
 }
 
-fn load_scene(source: &SceneSource, scene: u32, prefix: bool, set: &mut ReferenceSet) -> Result<(), BuildError> {
+fn load_scene(
+    source: &SceneSource,
+    scene: u32,
+    prefix: bool,
+    set: &mut ReferenceSet,
+) -> Result<(), BuildError> {
     let model = read_model(&source.colmap_dir)?;
     set.model_points += model.points3d.len();
     let names: Vec<String> = match &source.references {
         Some(list) => read_name_list(list)?,
-        None => model.images.iter().map(|image| image.name.clone()).collect(),
+        None => model
+            .images
+            .iter()
+            .map(|image| image.name.clone())
+            .collect(),
     };
     if names.is_empty() {
-        return Err(BuildError::NoReferences { source_dir: source.references.clone().unwrap_or(source.colmap_dir.clone()) });
+        return Err(BuildError::NoReferences {
+            source_dir: source
+                .references
+                .clone()
+                .unwrap_or(source.colmap_dir.clone()),
+        });
     }
     let index = model.image_name_index();
-    let list_path = || source.references.clone().unwrap_or_else(|| source.colmap_dir.clone());
+    let list_path = || {
+        source
+            .references
+            .clone()
+            .unwrap_or_else(|| source.colmap_dir.clone())
+    };
     let mut unique = HashSet::with_capacity(names.len());
     // COLMAP camera id -> index into set.cameras, for this scene only.
     let mut camera_index: BTreeMap<u32, u32> = BTreeMap::new();
     for name in &names {
         if !unique.insert(name.as_str()) {
-            return Err(BuildError::DuplicateReference { list: list_path(), name: name.clone() });
+            return Err(BuildError::DuplicateReference {
+                list: list_path(),
+                name: name.clone(),
+            });
         }
         let Some(&position) = index.get(name.as_str()) else {
             return Err(BuildError::UnknownReference {
@@ -143,8 +173,17 @@ fn load_scene(source: &SceneSource, scene: u32, prefix: bool, set: &mut Referenc
                 camera_id: image.camera_id,
             });
         };
-        let camera = Camera::from_colmap(&colmap_camera.model, colmap_camera.width, colmap_camera.height, &colmap_camera.params)
-            .map_err(|e| BuildError::Camera { model: source.colmap_dir.clone(), camera_id: image.camera_id, source: e })?;
+        let camera = Camera::from_colmap(
+            &colmap_camera.model,
+            colmap_camera.width,
+            colmap_camera.height,
+            &colmap_camera.params,
+        )
+        .map_err(|e| BuildError::Camera {
+            model: source.colmap_dir.clone(),
+            camera_id: image.camera_id,
+            source: e,
+        })?;
         let pose = Pose::from_colmap(image.qvec, image.tvec).map_err(|e| BuildError::Pose {
             model: source.colmap_dir.clone(),
             name: name.clone(),
@@ -153,8 +192,10 @@ fn load_scene(source: &SceneSource, scene: u32, prefix: bool, set: &mut Referenc
         let camera_slot = match camera_index.get(&image.camera_id) {
             Some(&slot) => slot,
             None => {
-                let slot = u32::try_from(set.cameras.len())
-                    .map_err(|_| BuildError::TooMany { what: "cameras", count: set.cameras.len() })?;
+                let slot = u32::try_from(set.cameras.len()).map_err(|_| BuildError::TooMany {
+                    what: "cameras",
+                    count: set.cameras.len(),
+                })?;
                 set.cameras.push(MapCamera {
                     model: colmap_camera.model.clone(),
                     width: colmap_camera.width,
@@ -167,17 +208,28 @@ fn load_scene(source: &SceneSource, scene: u32, prefix: bool, set: &mut Referenc
         };
         let path = source.images_dir.join(name);
         if !path.is_file() {
-            return Err(BuildError::MissingImage { name: name.clone(), path });
+            return Err(BuildError::MissingImage {
+                name: name.clone(),
+                path,
+            });
         }
         set.images.push(ReferenceImage {
-            name: if prefix { format!("{}/{}", source.name, name) } else { name.clone() },
+            name: if prefix {
+                format!("{}/{}", source.name, name)
+            } else {
+                name.clone()
+            },
             colmap_name: name.clone(),
             path,
             camera: camera_slot,
             colmap_camera_id: image.camera_id,
             qvec: image.qvec,
             tvec: image.tvec,
-            view: View { camera, pose, scene },
+            view: View {
+                camera,
+                pose,
+                scene,
+            },
         });
     }
     Ok(())

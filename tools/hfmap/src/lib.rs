@@ -17,6 +17,7 @@
 
 pub mod assemble;
 pub mod error;
+pub mod eval;
 pub mod extract;
 pub mod geometry;
 pub mod info;

@@ -19,7 +19,11 @@ use hfmap::triangulation::TriangulationParams;
 use hfmap::verify::MatchParams;
 
 #[derive(Debug, Parser)]
-#[command(name = "hfmap", version, about = "Map compiler and statistics for hfloc maps")]
+#[command(
+    name = "hfmap",
+    version,
+    about = "Map compiler and statistics for hfloc maps"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -31,6 +35,9 @@ enum Command {
     Build(Box<BuildArgs>),
     /// Print a map's statistics and its size per component.
     Info(InfoArgs),
+    /// Build maps, localize the queries with the device's localizer and score them (report,
+    /// results.csv, plots).
+    Eval(Box<hfmap::eval::cli::EvalArgs>),
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -146,15 +153,22 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Build(args) => build(&args),
         Command::Info(args) => info(&args),
+        Command::Eval(args) => hfmap::eval::cli::run(&args),
     }
 }
 
 /// `--width/--height` if given, else the size the ONNX file declares, else `fallback`.
-fn input_size(model: &Path, width: Option<usize>, height: Option<usize>, fallback: (usize, usize)) -> Result<(usize, usize)> {
+fn input_size(
+    model: &Path,
+    width: Option<usize>,
+    height: Option<usize>,
+    fallback: (usize, usize),
+) -> Result<(usize, usize)> {
     if let (Some(w), Some(h)) = (width, height) {
         return Ok((w, h));
     }
-    let declared = declared_input_size(model).with_context(|| format!("reading the input size of {}", model.display()))?;
+    let declared = declared_input_size(model)
+        .with_context(|| format!("reading the input size of {}", model.display()))?;
     let (w, h) = declared.map(|(h, w)| (w, h)).unwrap_or(fallback);
     Ok((width.unwrap_or(w), height.unwrap_or(h)))
 }
@@ -186,14 +200,24 @@ fn build(args: &BuildArgs) -> Result<()> {
         Some(path) => input_size(path, args.global_width, args.global_height, (width, height))?,
         None => (width, height),
     };
-    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let config = BuildConfig {
         sources,
         extractor: ExtractorSpec {
             model: args.model.clone(),
             global_model: args.global_model.clone(),
-            local: ModelConfig { width, height, threads: 1 },
-            global: ModelConfig { width: global_width, height: global_height, threads: 1 },
+            local: ModelConfig {
+                width,
+                height,
+                threads: 1,
+            },
+            global: ModelConfig {
+                width: global_width,
+                height: global_height,
+                threads: 1,
+            },
             detector: DetectorConfig {
                 nms_radius: args.nms_radius,
                 max_keypoints: args.max_keypoints,
@@ -207,7 +231,10 @@ fn build(args: &BuildArgs) -> Result<()> {
             min_overlap: args.min_overlap,
             retrieval_top_k: args.retrieval_top_k,
         },
-        matching: MatchParams { ratio: args.ratio, max_sampson_px: args.max_sampson_px },
+        matching: MatchParams {
+            ratio: args.ratio,
+            max_sampson_px: args.max_sampson_px,
+        },
         triangulation: TriangulationParams {
             min_views: args.min_views,
             max_reprojection_px: args.max_reprojection_px,
@@ -229,8 +256,13 @@ fn build(args: &BuildArgs) -> Result<()> {
 
 #[allow(clippy::print_stdout)] // the statistics are the command's output
 fn info(args: &InfoArgs) -> Result<()> {
-    let map = Map::open_with(&args.map, OpenOptions { verify_checksum: !args.no_checksum })
-        .with_context(|| format!("opening map {}", args.map.display()))?;
+    let map = Map::open_with(
+        &args.map,
+        OpenOptions {
+            verify_checksum: !args.no_checksum,
+        },
+    )
+    .with_context(|| format!("opening map {}", args.map.display()))?;
     let report_file = report_path(&args.map);
     let (report, note) = if report_file.is_file() {
         match read_report(&report_file) {
@@ -238,8 +270,20 @@ fn info(args: &InfoArgs) -> Result<()> {
             Err(e) => (None, format!("its build report is unreadable ({e})")),
         }
     } else {
-        (None, format!("no build report {} was found", report_file.display()))
+        (
+            None,
+            format!("no build report {} was found", report_file.display()),
+        )
     };
-    print!("{}", render_info(&args.map.display().to_string(), &map.view(), report.as_ref(), &note, args.images));
+    print!(
+        "{}",
+        render_info(
+            &args.map.display().to_string(),
+            &map.view(),
+            report.as_ref(),
+            &note,
+            args.images
+        )
+    );
     Ok(())
 }

@@ -46,7 +46,11 @@ pub struct PairParams {
 
 impl Default for PairParams {
     fn default() -> Self {
-        PairParams { max_view_angle_deg: 60.0, min_overlap: 0.3, retrieval_top_k: 5 }
+        PairParams {
+            max_view_angle_deg: 60.0,
+            min_overlap: 0.3,
+            retrieval_top_k: 5,
+        }
     }
 }
 
@@ -75,7 +79,11 @@ pub fn axes_closest_approach(a: &Pose, b: &Pose) -> Option<(f64, f64)> {
 
 /// Angle in degrees between two cameras' viewing directions.
 pub fn view_angle_deg(a: &Pose, b: &Pose) -> f64 {
-    a.viewing_direction().dot(&b.viewing_direction()).clamp(-1.0, 1.0).acos().to_degrees()
+    a.viewing_direction()
+        .dot(&b.viewing_direction())
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees()
 }
 
 fn median(values: &mut [f64]) -> Option<f64> {
@@ -84,7 +92,11 @@ fn median(values: &mut [f64]) -> Option<f64> {
     }
     values.sort_by(f64::total_cmp);
     let mid = values.len() / 2;
-    Some(if values.len().is_multiple_of(2) { 0.5 * (values[mid - 1] + values[mid]) } else { values[mid] })
+    Some(if values.len().is_multiple_of(2) {
+        0.5 * (values[mid - 1] + values[mid])
+    } else {
+        values[mid]
+    })
 }
 
 /// Scene depth of every view along its optical axis (rule 1 of the module docs).
@@ -111,7 +123,9 @@ pub fn scene_depths(views: &[View]) -> Vec<f64> {
         s
     };
     for scene in scenes {
-        let members: Vec<usize> = (0..views.len()).filter(|&i| views[i].scene == scene).collect();
+        let members: Vec<usize> = (0..views.len())
+            .filter(|&i| views[i].scene == scene)
+            .collect();
         let mut known: Vec<f64> = members.iter().filter_map(|&i| depths[i]).collect();
         let fallback = median(&mut known).or_else(|| {
             let mut nearest: Vec<f64> = members
@@ -145,7 +159,10 @@ pub fn frustum_overlap(from: &View, depth: f64, to: &View) -> f64 {
     let mut total = 0usize;
     for v in 0..GRID {
         for u in 0..GRID {
-            let pixel = Point2::new((u as f64 + 0.5) / GRID as f64 * w, (v as f64 + 0.5) / GRID as f64 * h);
+            let pixel = Point2::new(
+                (u as f64 + 0.5) / GRID as f64 * w,
+                (v as f64 + 0.5) / GRID as f64 * h,
+            );
             let n = from.camera.pixel_to_normalized(&pixel);
             for factor in DEPTH_FACTORS {
                 total += 1;
@@ -164,7 +181,13 @@ pub fn frustum_overlap(from: &View, depth: f64, to: &View) -> f64 {
 }
 
 /// Whether two views are covisible by pose (rule 3), given their scene depths.
-pub fn covisible_by_pose(a: &View, depth_a: f64, b: &View, depth_b: f64, params: &PairParams) -> bool {
+pub fn covisible_by_pose(
+    a: &View,
+    depth_a: f64,
+    b: &View,
+    depth_b: f64,
+    params: &PairParams,
+) -> bool {
     a.scene == b.scene
         && view_angle_deg(&a.pose, &b.pose) <= params.max_view_angle_deg
         && frustum_overlap(a, depth_a, b).max(frustum_overlap(b, depth_b, a)) >= params.min_overlap
@@ -195,7 +218,11 @@ pub fn retrieval_pairs(views: &[View], globals: &[f32], dim: usize, k: usize) ->
         .chunks_exact(dim)
         .map(|row| {
             let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
-            let inv = if norm > 0.0 && norm.is_finite() { 1.0 / norm } else { 0.0 };
+            let inv = if norm > 0.0 && norm.is_finite() {
+                1.0 / norm
+            } else {
+                0.0
+            };
             row.iter().map(|v| v * inv).collect()
         })
         .collect();
@@ -207,7 +234,14 @@ pub fn retrieval_pairs(views: &[View], globals: &[f32], dim: usize, k: usize) ->
             .filter(|(j, _)| *j != i && views[*j].scene == views[i].scene)
             .map(|(j, other)| {
                 let score: f32 = row.iter().zip(other).map(|(a, b)| a * b).sum();
-                (if score.is_nan() { f32::NEG_INFINITY } else { score }, j)
+                (
+                    if score.is_nan() {
+                        f32::NEG_INFINITY
+                    } else {
+                        score
+                    },
+                    j,
+                )
             })
             .collect();
         scored.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
@@ -221,7 +255,11 @@ pub fn retrieval_pairs(views: &[View], globals: &[f32], dim: usize, k: usize) ->
 }
 
 /// The union of pose and retrieval pairs, sorted by `(a, b)`.
-pub fn select_pairs(views: &[View], globals: Option<(&[f32], usize)>, params: &PairParams) -> Vec<ImagePair> {
+pub fn select_pairs(
+    views: &[View],
+    globals: Option<(&[f32], usize)>,
+    params: &PairParams,
+) -> Vec<ImagePair> {
     let by_pose = pose_pairs(views, params);
     let by_retrieval = match globals {
         Some((g, dim)) => retrieval_pairs(views, g, dim, params.retrieval_top_k),
@@ -257,7 +295,11 @@ mod tests {
         let c = Point3::from(center);
         let forward = (Point3::from(target) - c).normalize();
         let rotation = UnitQuaternion::face_towards(&forward, &Vector3::y()).inverse();
-        View { camera: camera(), pose: Pose::from_rotation_and_center(rotation, &c), scene }
+        View {
+            camera: camera(),
+            pose: Pose::from_rotation_and_center(rotation, &c),
+            scene,
+        }
     }
 
     /// Views on a circle of radius 4 around the origin, `step` degrees apart.
@@ -281,12 +323,24 @@ mod tests {
 
     #[test]
     fn parallel_axes_have_no_closest_approach_and_fall_back_to_baselines() {
-        let views = vec![view([0.0, 0.0, 0.0], [0.0, 0.0, 10.0], 0), view([1.0, 0.0, 0.0], [1.0, 0.0, 10.0], 0)];
+        let views = vec![
+            view([0.0, 0.0, 0.0], [0.0, 0.0, 10.0], 0),
+            view([1.0, 0.0, 0.0], [1.0, 0.0, 10.0], 0),
+        ];
         assert!(axes_closest_approach(&views[0].pose, &views[1].pose).is_none());
         let depths = scene_depths(&views);
-        assert!((depths[0] - FALLBACK_DEPTH_BASELINES).abs() < 1e-9, "{depths:?}");
+        assert!(
+            (depths[0] - FALLBACK_DEPTH_BASELINES).abs() < 1e-9,
+            "{depths:?}"
+        );
         // Sideways by a tenth of the depth: the frustums overlap almost entirely.
-        assert!(covisible_by_pose(&views[0], 10.0, &views[1], 10.0, &PairParams::default()));
+        assert!(covisible_by_pose(
+            &views[0],
+            10.0,
+            &views[1],
+            10.0,
+            &PairParams::default()
+        ));
     }
 
     #[test]
@@ -309,7 +363,16 @@ mod tests {
     fn views_looking_away_from_each_other_are_not_covisible() {
         let a = view([0.0, 0.0, 0.0], [0.0, 0.0, 10.0], 0);
         let b = view([0.0, 0.0, -1.0], [0.0, 0.0, -10.0], 0);
-        assert!(!covisible_by_pose(&a, 10.0, &b, 10.0, &PairParams { max_view_angle_deg: 180.0, ..PairParams::default() }));
+        assert!(!covisible_by_pose(
+            &a,
+            10.0,
+            &b,
+            10.0,
+            &PairParams {
+                max_view_angle_deg: 180.0,
+                ..PairParams::default()
+            }
+        ));
     }
 
     #[test]
@@ -318,7 +381,10 @@ mod tests {
         views[1].scene = 1;
         let globals = vec![1.0, 0.0, 1.0, 0.0, 1.0, 0.0];
         let pairs = select_pairs(&views, Some((&globals, 2)), &PairParams::default());
-        assert_eq!(pairs.iter().map(|p| (p.a, p.b)).collect::<Vec<_>>(), vec![(0, 2)]);
+        assert_eq!(
+            pairs.iter().map(|p| (p.a, p.b)).collect::<Vec<_>>(),
+            vec![(0, 2)]
+        );
     }
 
     #[test]
@@ -326,8 +392,18 @@ mod tests {
         // Images 0 and 2 are near-identical; image 1 is orthogonal to both.
         let views = vec![view([0.0; 3], [0.0, 0.0, 1.0], 0); 3];
         let globals = vec![1.0, 0.0, 0.0, 1.0, 0.9, 0.1];
-        assert_eq!(retrieval_pairs(&views, &globals, 2, 1), vec![(0, 2), (1, 2)]);
-        let pairs = select_pairs(&views, Some((&globals, 2)), &PairParams { retrieval_top_k: 1, ..PairParams::default() });
+        assert_eq!(
+            retrieval_pairs(&views, &globals, 2, 1),
+            vec![(0, 2), (1, 2)]
+        );
+        let pairs = select_pairs(
+            &views,
+            Some((&globals, 2)),
+            &PairParams {
+                retrieval_top_k: 1,
+                ..PairParams::default()
+            },
+        );
         let p02 = pairs.iter().find(|p| (p.a, p.b) == (0, 2)).unwrap();
         assert!(p02.by_pose && p02.by_retrieval);
     }

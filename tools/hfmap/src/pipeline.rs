@@ -48,35 +48,72 @@ impl BuildConfig {
             Err(BuildError::InvalidParameter { name, value, why })
         };
         if self.sources.is_empty() {
-            return bad("sources", "none".into(), "give --colmap/--images or at least one --dataset");
+            return bad(
+                "sources",
+                "none".into(),
+                "give --colmap/--images or at least one --dataset",
+            );
         }
         if self.threads == 0 {
-            return bad("threads", "0".into(), "at least one worker thread is needed");
+            return bad(
+                "threads",
+                "0".into(),
+                "at least one worker thread is needed",
+            );
         }
         if !(self.matching.ratio > 0.0 && self.matching.ratio <= 1.0) {
-            return bad("ratio", self.matching.ratio.to_string(), "the ratio test needs a value in (0, 1]");
+            return bad(
+                "ratio",
+                self.matching.ratio.to_string(),
+                "the ratio test needs a value in (0, 1]",
+            );
         }
         if !positive(self.matching.max_sampson_px) {
-            return bad("max-sampson-px", self.matching.max_sampson_px.to_string(), "must be positive");
+            return bad(
+                "max-sampson-px",
+                self.matching.max_sampson_px.to_string(),
+                "must be positive",
+            );
         }
         if self.triangulation.min_views < 2 {
-            return bad("min-views", self.triangulation.min_views.to_string(), "a point needs at least two views");
+            return bad(
+                "min-views",
+                self.triangulation.min_views.to_string(),
+                "a point needs at least two views",
+            );
         }
         if !positive(self.triangulation.max_reprojection_px) {
-            return bad("max-reprojection-px", self.triangulation.max_reprojection_px.to_string(), "must be positive");
+            return bad(
+                "max-reprojection-px",
+                self.triangulation.max_reprojection_px.to_string(),
+                "must be positive",
+            );
         }
         if !non_negative(self.triangulation.min_angle_deg) {
-            return bad("min-angle-deg", self.triangulation.min_angle_deg.to_string(), "must be non-negative");
+            return bad(
+                "min-angle-deg",
+                self.triangulation.min_angle_deg.to_string(),
+                "must be non-negative",
+            );
         }
-        if !non_negative(self.pairs.max_view_angle_deg) || !(0.0..=1.0).contains(&self.pairs.min_overlap) {
+        if !non_negative(self.pairs.max_view_angle_deg)
+            || !(0.0..=1.0).contains(&self.pairs.min_overlap)
+        {
             return bad(
                 "pair rule",
-                format!("max view angle {}, min overlap {}", self.pairs.max_view_angle_deg, self.pairs.min_overlap),
+                format!(
+                    "max view angle {}, min overlap {}",
+                    self.pairs.max_view_angle_deg, self.pairs.min_overlap
+                ),
                 "the angle must be non-negative and the overlap in [0, 1]",
             );
         }
         if self.max_pca_dim == 0 {
-            return bad("pca-dim", "0".into(), "retrieval needs at least one dimension");
+            return bad(
+                "pca-dim",
+                "0".into(),
+                "retrieval needs at least one dimension",
+            );
         }
         Ok(())
     }
@@ -121,14 +158,26 @@ pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
     // 1. Features.
     let progress = if config.progress {
         let bar = ProgressBar::new(references.images.len() as u64);
-        if let Ok(style) = ProgressStyle::with_template("{spinner} extracting {pos}/{len} [{bar:40}] {elapsed_precise} eta {eta}") {
+        if let Ok(style) = ProgressStyle::with_template(
+            "{spinner} extracting {pos}/{len} [{bar:40}] {elapsed_precise} eta {eta}",
+        ) {
             bar.set_style(style.progress_chars("=> "));
         }
         bar
     } else {
-        ProgressBar::with_draw_target(Some(references.images.len() as u64), ProgressDrawTarget::hidden())
+        ProgressBar::with_draw_target(
+            Some(references.images.len() as u64),
+            ProgressDrawTarget::hidden(),
+        )
     };
-    let extraction = extract_all(&config.extractor, &references.images, &references.cameras, &pool, &progress, !config.dry_run)?;
+    let extraction = extract_all(
+        &config.extractor,
+        &references.images,
+        &references.cameras,
+        &pool,
+        &progress,
+        !config.dry_run,
+    )?;
     progress.finish_and_clear();
     let features = extraction.features;
     log::info!(
@@ -143,24 +192,37 @@ pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
     let t_match = Instant::now();
     let views = references.views();
     let globals = features.stacked_globals();
-    let pairs = select_pairs(&views, (features.global_dim > 0).then_some((globals.as_slice(), features.global_dim)), &config.pairs);
+    let pairs = select_pairs(
+        &views,
+        (features.global_dim > 0).then_some((globals.as_slice(), features.global_dim)),
+        &config.pairs,
+    );
     let by_pose = pairs.iter().filter(|p| p.by_pose).count();
     let by_retrieval = pairs.iter().filter(|p| p.by_retrieval).count();
-    log::info!("{} pairs ({by_pose} covisible by pose, {by_retrieval} by retrieval)", pairs.len());
+    log::info!(
+        "{} pairs ({by_pose} covisible by pose, {by_retrieval} by retrieval)",
+        pairs.len()
+    );
 
     // 3. Matches, verified against the poses.
     let all_bearings: Vec<Vec<Vector3<f64>>> = pool.install(|| {
-        views.par_iter().zip(&features.images).map(|(view, f)| bearings(&view.camera, &f.keypoints)).collect()
+        views
+            .par_iter()
+            .zip(&features.images)
+            .map(|(view, f)| bearings(&view.camera, &f.keypoints))
+            .collect()
     });
     let matched: Vec<Result<PairMatches, BuildError>> = pool.install(|| {
         pairs
             .par_iter()
             .map(|&pair| {
-                match_pair(pair, &views, &features, &all_bearings, &config.matching).map_err(|source| BuildError::Matching {
-                    a: references.images[pair.a as usize].name.clone(),
-                    b: references.images[pair.b as usize].name.clone(),
-                    source,
-                })
+                match_pair(pair, &views, &features, &all_bearings, &config.matching).map_err(
+                    |source| BuildError::Matching {
+                        a: references.images[pair.a as usize].name.clone(),
+                        b: references.images[pair.b as usize].name.clone(),
+                        source,
+                    },
+                )
             })
             .collect()
     });
@@ -185,8 +247,15 @@ pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
         track_stats.redundant
     );
     let t_tri = Instant::now();
-    let (points, tri_stats) =
-        pool.install(|| triangulate_tracks(&views, &features, &all_bearings, &tracks, &config.triangulation));
+    let (points, tri_stats) = pool.install(|| {
+        triangulate_tracks(
+            &views,
+            &features,
+            &all_bearings,
+            &tracks,
+            &config.triangulation,
+        )
+    });
     let triangulation_seconds = t_tri.elapsed().as_secs_f64();
     log::info!(
         "{} points from {} tracks (rejected: {} too few views, {} degenerate, {} small angle; dropped \
@@ -208,6 +277,15 @@ pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
         }
     }
     let n_obs: usize = observations_per_image.iter().sum();
+    let median_of = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(0.0)
+    };
+    log::info!(
+        "median per-point reprojection error {:.2} px, median triangulation angle {:.1} deg",
+        median_of(points.iter().map(|p| p.mean_reprojection_px).collect()),
+        median_of(points.iter().map(|p| p.angle_deg).collect())
+    );
     log::info!(
         "{} observations: {:.1} per image, mean track length {:.2}, ratio of matched keypoints {:.3}",
         n_obs,
@@ -225,11 +303,21 @@ pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
             input_width: config.extractor.local.width as u32,
             input_height: config.extractor.local.height as u32,
         };
-        let data = assemble_map(&references, &features, &points, &identity, config.encoding, config.max_pca_dim)?;
+        let data = assemble_map(
+            &references,
+            &features,
+            &points,
+            &identity,
+            config.encoding,
+            config.max_pca_dim,
+        )?;
         if let Some(parent) = config.out.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(|e| BuildError::io(parent, e))?;
         }
-        write_map(&config.out, &data).map_err(|source| BuildError::WriteMap { path: config.out.clone(), source })?;
+        write_map(&config.out, &data).map_err(|source| BuildError::WriteMap {
+            path: config.out.clone(),
+            source,
+        })?;
     }
     let writing_seconds = t_write.elapsed().as_secs_f64();
 
@@ -272,7 +360,10 @@ pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
         images,
     };
     if config.dry_run {
-        log::info!("dry run: nothing written ({:.1} s total)", report.seconds.total);
+        log::info!(
+            "dry run: nothing written ({:.1} s total)",
+            report.seconds.total
+        );
     } else {
         write_report(&report_path(&config.out), &report)?;
         log::info!(

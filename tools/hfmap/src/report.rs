@@ -54,7 +54,10 @@ pub struct BuildReport {
 
 /// Where the report of the map at `map` lives.
 pub fn report_path(map: &Path) -> PathBuf {
-    let mut name = map.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    let mut name = map
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_default();
     name.push(".report.toml");
     map.with_file_name(name)
 }
@@ -62,9 +65,14 @@ pub fn report_path(map: &Path) -> PathBuf {
 /// Writes `report` to `path` through a temporary file and a rename, so a reader never sees a
 /// half-written report.
 pub fn write_report(path: &Path, report: &BuildReport) -> Result<(), BuildError> {
-    let text = toml::to_string_pretty(report)
-        .map_err(|e| BuildError::Report { path: path.to_path_buf(), message: e.to_string() })?;
-    let mut temp_name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    let text = toml::to_string_pretty(report).map_err(|e| BuildError::Report {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    let mut temp_name = path
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_default();
     temp_name.push(format!(".tmp.{}", std::process::id()));
     let temp = path.with_file_name(temp_name);
     std::fs::write(&temp, text).map_err(|e| BuildError::io(&temp, e))?;
@@ -77,5 +85,8 @@ pub fn write_report(path: &Path, report: &BuildReport) -> Result<(), BuildError>
 /// Reads a report written by [`write_report`].
 pub fn read_report(path: &Path) -> Result<BuildReport, BuildError> {
     let text = std::fs::read_to_string(path).map_err(|e| BuildError::io(path, e))?;
-    toml::from_str(&text).map_err(|e| BuildError::Report { path: path.to_path_buf(), message: e.to_string() })
+    toml::from_str(&text).map_err(|e| BuildError::Report {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
 }

@@ -50,7 +50,11 @@ impl Forest {
 
     fn take_images(&mut self, root: u32, own_image: u32) -> Vec<u32> {
         let images = std::mem::take(&mut self.images[root as usize]);
-        if images.is_empty() { vec![own_image] } else { images }
+        if images.is_empty() {
+            vec![own_image]
+        } else {
+            images
+        }
     }
 }
 
@@ -87,7 +91,10 @@ fn merge_sorted(a: Vec<u32>, b: Vec<u32>) -> Vec<u32> {
 /// Builds consistent tracks from the verified matches of all pairs. `keypoints_per_image[i]`
 /// is image `i`'s keypoint count (matches refer to keypoint indices below it). Tracks come
 /// ordered by their first observation, so points stored in this order are clustered by image.
-pub fn build_tracks(keypoints_per_image: &[usize], pairs: &[PairMatches]) -> (Vec<Track>, TrackStats) {
+pub fn build_tracks(
+    keypoints_per_image: &[usize],
+    pairs: &[PairMatches],
+) -> (Vec<Track>, TrackStats) {
     let mut offsets = Vec::with_capacity(keypoints_per_image.len() + 1);
     let mut total = 0u64;
     offsets.push(0u64);
@@ -101,7 +108,8 @@ pub fn build_tracks(keypoints_per_image: &[usize], pairs: &[PairMatches]) -> (Ve
             .then(|| u32::try_from(offsets[i] + u64::from(kp)).ok())
             .flatten()
     };
-    let image_of = |node: u32| -> u32 { (offsets.partition_point(|&o| o <= u64::from(node)) - 1) as u32 };
+    let image_of =
+        |node: u32| -> u32 { (offsets.partition_point(|&o| o <= u64::from(node)) - 1) as u32 };
 
     // (sampson, node_a, node_b); ties broken by node ids so the result is deterministic.
     let mut edges: Vec<(f64, u32, u32)> = Vec::new();
@@ -114,9 +122,17 @@ pub fn build_tracks(keypoints_per_image: &[usize], pairs: &[PairMatches]) -> (Ve
     }
     edges.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)).then(x.2.cmp(&y.2)));
 
-    let n_nodes = usize::try_from(total).unwrap_or(usize::MAX).min(u32::MAX as usize);
-    let mut forest = Forest { parent: (0..n_nodes as u32).collect(), images: vec![Vec::new(); n_nodes] };
-    let mut stats = TrackStats { matches: edges.len(), ..TrackStats::default() };
+    let n_nodes = usize::try_from(total)
+        .unwrap_or(usize::MAX)
+        .min(u32::MAX as usize);
+    let mut forest = Forest {
+        parent: (0..n_nodes as u32).collect(),
+        images: vec![Vec::new(); n_nodes],
+    };
+    let mut stats = TrackStats {
+        matches: edges.len(),
+        ..TrackStats::default()
+    };
     for &(_, a, b) in &edges {
         let (ra, rb) = (forest.find(a), forest.find(b));
         if ra == rb {
@@ -131,7 +147,11 @@ pub fn build_tracks(keypoints_per_image: &[usize], pairs: &[PairMatches]) -> (Ve
             forest.images[rb as usize] = images_b;
             continue;
         }
-        let (root, child) = if images_a.len() >= images_b.len() { (ra, rb) } else { (rb, ra) };
+        let (root, child) = if images_a.len() >= images_b.len() {
+            (ra, rb)
+        } else {
+            (rb, ra)
+        };
         forest.parent[child as usize] = root;
         forest.images[root as usize] = merge_sorted(images_a, images_b);
     }
@@ -167,30 +187,69 @@ mod tests {
 
     fn pair(a: u32, b: u32, matches: &[(u32, u32, f64)]) -> PairMatches {
         PairMatches {
-            pair: ImagePair { a, b, by_pose: true, by_retrieval: false },
+            pair: ImagePair {
+                a,
+                b,
+                by_pose: true,
+                by_retrieval: false,
+            },
             putative: matches.len(),
-            verified: matches.iter().map(|&(kp_a, kp_b, sampson_px)| TwoViewMatch { kp_a, kp_b, sampson_px }).collect(),
+            verified: matches
+                .iter()
+                .map(|&(kp_a, kp_b, sampson_px)| TwoViewMatch {
+                    kp_a,
+                    kp_b,
+                    sampson_px,
+                })
+                .collect(),
         }
     }
 
     #[test]
     fn matches_chain_into_one_track_across_pairs() {
-        let pairs = [pair(0, 1, &[(3, 4, 0.1)]), pair(1, 2, &[(4, 0, 0.2)]), pair(0, 2, &[(3, 0, 0.3)])];
+        let pairs = [
+            pair(0, 1, &[(3, 4, 0.1)]),
+            pair(1, 2, &[(4, 0, 0.2)]),
+            pair(0, 2, &[(3, 0, 0.3)]),
+        ];
         let (tracks, stats) = build_tracks(&[5, 5, 5], &pairs);
-        assert_eq!(tracks, vec![Track { observations: vec![(0, 3), (1, 4), (2, 0)] }]);
-        assert_eq!((stats.matches, stats.redundant, stats.conflicting, stats.tracks), (3, 1, 0, 1));
+        assert_eq!(
+            tracks,
+            vec![Track {
+                observations: vec![(0, 3), (1, 4), (2, 0)]
+            }]
+        );
+        assert_eq!(
+            (
+                stats.matches,
+                stats.redundant,
+                stats.conflicting,
+                stats.tracks
+            ),
+            (3, 1, 0, 1)
+        );
     }
 
     #[test]
     fn a_chain_with_two_keypoints_of_one_image_is_split_at_its_weakest_link() {
         // (0,1)–(1,1)–(0,2): the weak (1,1)–(0,2) link would put keypoints 1 and 2 of image 0
         // into one track; it is refused and (0,2) stays with its strong partner in image 2.
-        let pairs = [pair(0, 1, &[(1, 1, 0.1), (2, 1, 2.5)]), pair(0, 2, &[(2, 7, 0.2)])];
+        let pairs = [
+            pair(0, 1, &[(1, 1, 0.1), (2, 1, 2.5)]),
+            pair(0, 2, &[(2, 7, 0.2)]),
+        ];
         let (tracks, stats) = build_tracks(&[3, 3, 8], &pairs);
         assert_eq!(stats.conflicting, 1);
         assert_eq!(
             tracks,
-            vec![Track { observations: vec![(0, 1), (1, 1)] }, Track { observations: vec![(0, 2), (2, 7)] }]
+            vec![
+                Track {
+                    observations: vec![(0, 1), (1, 1)]
+                },
+                Track {
+                    observations: vec![(0, 2), (2, 7)]
+                }
+            ]
         );
         for track in &tracks {
             let mut images: Vec<u32> = track.observations.iter().map(|o| o.0).collect();
@@ -202,13 +261,22 @@ mod tests {
     #[test]
     fn out_of_range_keypoints_are_ignored() {
         let (tracks, stats) = build_tracks(&[2, 2], &[pair(0, 1, &[(0, 9, 0.1), (1, 1, 0.2)])]);
-        assert_eq!(tracks, vec![Track { observations: vec![(0, 1), (1, 1)] }]);
+        assert_eq!(
+            tracks,
+            vec![Track {
+                observations: vec![(0, 1), (1, 1)]
+            }]
+        );
         assert_eq!(stats.matches, 1);
     }
 
     #[test]
     fn tracks_are_ordered_by_first_observation() {
-        let pairs = [pair(1, 2, &[(0, 0, 0.1)]), pair(0, 1, &[(5, 3, 0.1)]), pair(0, 2, &[(1, 4, 0.1)])];
+        let pairs = [
+            pair(1, 2, &[(0, 0, 0.1)]),
+            pair(0, 1, &[(5, 3, 0.1)]),
+            pair(0, 2, &[(1, 4, 0.1)]),
+        ];
         let (tracks, _) = build_tracks(&[6, 6, 6], &pairs);
         let firsts: Vec<(u32, u32)> = tracks.iter().map(|t| t.observations[0]).collect();
         assert_eq!(firsts, vec![(0, 1), (0, 5), (1, 0)]);

@@ -7,7 +7,8 @@
 //! its largest triangulation angle is at least `min_angle_deg`.
 
 use hfloc_core::triangulate::{
-    PointObservation, refine_point_gauss_newton, reprojection_error_px, triangulate_dlt, triangulation_angle_deg,
+    PointObservation, refine_point_gauss_newton, reprojection_error_px, triangulate_dlt,
+    triangulation_angle_deg,
 };
 use nalgebra::{Point2, Point3, Vector3};
 use rayon::prelude::*;
@@ -31,7 +32,12 @@ pub struct TriangulationParams {
 
 impl Default for TriangulationParams {
     fn default() -> Self {
-        TriangulationParams { min_views: 2, max_reprojection_px: 4.0, min_angle_deg: 1.5, refine_iterations: 10 }
+        TriangulationParams {
+            min_views: 2,
+            max_reprojection_px: 4.0,
+            min_angle_deg: 1.5,
+            refine_iterations: 10,
+        }
     }
 }
 
@@ -88,7 +94,11 @@ pub fn triangulate_track(
 ) -> TrackOutcome {
     let min_views = params.min_views.max(2);
     let mut observations = track.observations.clone();
-    let mut outcome = TrackOutcome { result: Err(Rejection::TooFewViews), dropped_behind: 0, dropped_reprojection: 0 };
+    let mut outcome = TrackOutcome {
+        result: Err(Rejection::TooFewViews),
+        dropped_behind: 0,
+        dropped_reprojection: 0,
+    };
     let pixel_of = |(image, kp): (u32, u32)| -> Point2<f64> {
         let p = keypoints[image as usize][kp as usize];
         Point2::new(f64::from(p[0]), f64::from(p[1]))
@@ -100,7 +110,12 @@ pub fn triangulate_track(
         }
         let rays: Vec<_> = observations
             .iter()
-            .map(|&(image, kp)| (views[image as usize].pose, bearings[image as usize][kp as usize]))
+            .map(|&(image, kp)| {
+                (
+                    views[image as usize].pose,
+                    bearings[image as usize][kp as usize],
+                )
+            })
             .collect();
         let Some(initial) = triangulate_dlt(&rays) else {
             outcome.result = Err(Rejection::Degenerate);
@@ -110,7 +125,11 @@ pub fn triangulate_track(
             .iter()
             .map(|&obs| {
                 let view = &views[obs.0 as usize];
-                PointObservation { camera: &view.camera, pose: &view.pose, pixel: pixel_of(obs) }
+                PointObservation {
+                    camera: &view.camera,
+                    pose: &view.pose,
+                    pixel: pixel_of(obs),
+                }
             })
             .collect();
         let point = refine_point_gauss_newton(&pixel_obs, &initial, params.refine_iterations);
@@ -119,7 +138,8 @@ pub fn triangulate_track(
             .iter()
             .map(|o| {
                 if o.pose.transform_vector(&point).z > 0.0 {
-                    reprojection_error_px(o.camera, o.pose, &point, &o.pixel).unwrap_or(f64::INFINITY)
+                    reprojection_error_px(o.camera, o.pose, &point, &o.pixel)
+                        .unwrap_or(f64::INFINITY)
                 } else {
                     f64::INFINITY
                 }
@@ -140,14 +160,22 @@ pub fn triangulate_track(
             observations.remove(worst);
             continue;
         }
-        let centres: Vec<Point3<f64>> = observations.iter().map(|&(i, _)| views[i as usize].pose.center()).collect();
+        let centres: Vec<Point3<f64>> = observations
+            .iter()
+            .map(|&(i, _)| views[i as usize].pose.center())
+            .collect();
         let angle_deg = triangulation_angle_deg(&point, &centres);
         if angle_deg < params.min_angle_deg {
             outcome.result = Err(Rejection::SmallAngle);
             return outcome;
         }
         let mean_reprojection_px = errors.iter().sum::<f64>() / errors.len() as f64;
-        outcome.result = Ok(TriangulatedPoint { xyz: point, observations, mean_reprojection_px, angle_deg });
+        outcome.result = Ok(TriangulatedPoint {
+            xyz: point,
+            observations,
+            mean_reprojection_px,
+            angle_deg,
+        });
         return outcome;
     }
 }
@@ -161,10 +189,19 @@ pub fn triangulate_tracks(
     tracks: &[Track],
     params: &TriangulationParams,
 ) -> (Vec<TriangulatedPoint>, TriangulationStats) {
-    let keypoints: Vec<&[[f32; 2]]> = features.images.iter().map(|f| f.keypoints.as_slice()).collect();
-    let outcomes: Vec<TrackOutcome> =
-        tracks.par_iter().map(|track| triangulate_track(views, &keypoints, bearings, track, params)).collect();
-    let mut stats = TriangulationStats { tracks: tracks.len(), ..TriangulationStats::default() };
+    let keypoints: Vec<&[[f32; 2]]> = features
+        .images
+        .iter()
+        .map(|f| f.keypoints.as_slice())
+        .collect();
+    let outcomes: Vec<TrackOutcome> = tracks
+        .par_iter()
+        .map(|track| triangulate_track(views, &keypoints, bearings, track, params))
+        .collect();
+    let mut stats = TriangulationStats {
+        tracks: tracks.len(),
+        ..TriangulationStats::default()
+    };
     let mut points = Vec::with_capacity(outcomes.len());
     for outcome in outcomes {
         stats.dropped_behind += outcome.dropped_behind;
@@ -191,13 +228,19 @@ mod tests {
 
     /// Four views on an arc of radius 5 looking at the origin, `step` degrees apart.
     fn views(step: f64) -> Vec<View> {
-        let camera = Camera::from_colmap("PINHOLE", 800, 600, &[700.0, 700.0, 400.0, 300.0]).unwrap();
+        let camera =
+            Camera::from_colmap("PINHOLE", 800, 600, &[700.0, 700.0, 400.0, 300.0]).unwrap();
         (0..4)
             .map(|k| {
                 let a = (k as f64 * step).to_radians();
                 let c = Point3::new(5.0 * a.sin(), 0.0, -5.0 * a.cos());
-                let rotation = UnitQuaternion::face_towards(&(-c.coords).normalize(), &Vector3::y()).inverse();
-                View { camera, pose: Pose::from_rotation_and_center(rotation, &c), scene: 0 }
+                let rotation =
+                    UnitQuaternion::face_towards(&(-c.coords).normalize(), &Vector3::y()).inverse();
+                View {
+                    camera,
+                    pose: Pose::from_rotation_and_center(rotation, &c),
+                    scene: 0,
+                }
             })
             .collect()
     }
@@ -206,7 +249,11 @@ mod tests {
     type Bearings = Vec<Vec<Vector3<f64>>>;
 
     /// One keypoint per view observing `point`, plus per-view pixel offsets.
-    fn observe(views: &[View], point: &Vector3<f64>, offsets: &[[f32; 2]]) -> (Keypoints, Bearings) {
+    fn observe(
+        views: &[View],
+        point: &Vector3<f64>,
+        offsets: &[[f32; 2]],
+    ) -> (Keypoints, Bearings) {
         let keypoints: Vec<Vec<[f32; 2]>> = views
             .iter()
             .zip(offsets)
@@ -215,17 +262,34 @@ mod tests {
                 vec![[px.x as f32 + o[0], px.y as f32 + o[1]]]
             })
             .collect();
-        let bearings = views.iter().zip(&keypoints).map(|(v, k)| crate::geometry::bearings(&v.camera, k)).collect();
+        let bearings = views
+            .iter()
+            .zip(&keypoints)
+            .map(|(v, k)| crate::geometry::bearings(&v.camera, k))
+            .collect();
         (keypoints, bearings)
     }
 
     fn track(n: u32) -> Track {
-        Track { observations: (0..n).map(|i| (i, 0)).collect() }
+        Track {
+            observations: (0..n).map(|i| (i, 0)).collect(),
+        }
     }
 
-    fn run(views: &[View], keypoints: &[Vec<[f32; 2]>], bearings: &[Vec<Vector3<f64>>], n: u32) -> TrackOutcome {
+    fn run(
+        views: &[View],
+        keypoints: &[Vec<[f32; 2]>],
+        bearings: &[Vec<Vector3<f64>>],
+        n: u32,
+    ) -> TrackOutcome {
         let kps: Vec<&[[f32; 2]]> = keypoints.iter().map(Vec::as_slice).collect();
-        triangulate_track(views, &kps, bearings, &track(n), &TriangulationParams::default())
+        triangulate_track(
+            views,
+            &kps,
+            bearings,
+            &track(n),
+            &TriangulationParams::default(),
+        )
     }
 
     #[test]
@@ -244,7 +308,11 @@ mod tests {
     fn a_far_off_observation_is_dropped_and_the_rest_kept() {
         let views = views(10.0);
         let point = Vector3::new(0.3, -0.2, 0.5);
-        let (k, b) = observe(&views, &point, &[[0.0; 2], [0.0; 2], [25.0, -18.0], [0.0; 2]]);
+        let (k, b) = observe(
+            &views,
+            &point,
+            &[[0.0; 2], [0.0; 2], [25.0, -18.0], [0.0; 2]],
+        );
         let outcome = run(&views, &k, &b, 4);
         assert_eq!(outcome.dropped_reprojection, 1);
         let p = outcome.result.unwrap();
@@ -255,7 +323,11 @@ mod tests {
     #[test]
     fn an_inconsistent_two_view_track_is_rejected() {
         let views = views(10.0);
-        let (k, b) = observe(&views, &Vector3::zeros(), &[[0.0; 2], [0.0, 30.0], [0.0; 2], [0.0; 2]]);
+        let (k, b) = observe(
+            &views,
+            &Vector3::zeros(),
+            &[[0.0; 2], [0.0, 30.0], [0.0; 2], [0.0; 2]],
+        );
         assert_eq!(run(&views, &k, &b, 2).result, Err(Rejection::TooFewViews));
     }
 

@@ -25,7 +25,10 @@ pub struct MatchParams {
 
 impl Default for MatchParams {
     fn default() -> Self {
-        MatchParams { ratio: 0.8, max_sampson_px: 3.0 }
+        MatchParams {
+            ratio: 0.8,
+            max_sampson_px: 3.0,
+        }
     }
 }
 
@@ -64,7 +67,11 @@ pub fn verify_epipolar(
         .filter_map(|&(i, j)| {
             let (ray_a, ray_b) = (bearings_a.get(i as usize)?, bearings_b.get(j as usize)?);
             let sampson_px = sampson_distance_normalized(&essential, ray_a, ray_b) * focal;
-            (sampson_px <= max_sampson_px).then_some(TwoViewMatch { kp_a: i, kp_b: j, sampson_px })
+            (sampson_px <= max_sampson_px).then_some(TwoViewMatch {
+                kp_a: i,
+                kp_b: j,
+                sampson_px,
+            })
         })
         .collect()
 }
@@ -84,6 +91,17 @@ pub fn match_pair(
         features.dim,
         params.ratio,
     )?;
-    let verified = verify_epipolar(&views[a], &bearings[a], &views[b], &bearings[b], &putative, params.max_sampson_px);
-    Ok(PairMatches { pair, putative: putative.len(), verified })
+    let verified = verify_epipolar(
+        &views[a],
+        &bearings[a],
+        &views[b],
+        &bearings[b],
+        &putative,
+        params.max_sampson_px,
+    );
+    Ok(PairMatches {
+        pair,
+        putative: putative.len(),
+        verified,
+    })
 }

@@ -11,9 +11,10 @@ use hfmap::report::{read_report, report_path};
 
 #[test]
 fn build_writes_a_valid_map_and_info_describes_it() {
-    let (Some(dataset), Some(model)) =
-        (common::dataset("strecha/fountain-P11"), common::build_file("models/test/hfnet-test-fp32.onnx"))
-    else {
+    let (Some(dataset), Some(model)) = (
+        common::dataset("strecha/fountain-P11"),
+        common::build_file("models/test/hfnet-test-fp32.onnx"),
+    ) else {
         return;
     };
     let tmp = tempfile::tempdir().unwrap();
@@ -41,14 +42,27 @@ fn build_writes_a_valid_map_and_info_describes_it() {
     assert_eq!(view.local_desc_dim(), 128);
     assert_eq!(view.params().global_desc_dim(), 1024);
     assert_eq!(view.reduced_global_dim(), list.len() - 1);
-    assert!(view.params().model_name().starts_with("hfnet-test-fp32.onnx:"));
+    assert!(
+        view.params()
+            .model_name()
+            .starts_with("hfnet-test-fp32.onnx:")
+    );
 
     let report = read_report(&report_path(&out)).unwrap();
     assert_eq!(report.images.len(), list.len());
-    assert!(report.images.iter().all(|i| i.keypoints > 0 && i.keypoints <= 500 && i.observations <= i.keypoints));
+    assert!(
+        report
+            .images
+            .iter()
+            .all(|i| i.keypoints > 0 && i.keypoints <= 500 && i.observations <= i.keypoints)
+    );
     assert_eq!(report.points, view.n_points());
 
-    let info = Command::new(env!("CARGO_BIN_EXE_hfmap")).arg("info").arg(&out).output().unwrap();
+    let info = Command::new(env!("CARGO_BIN_EXE_hfmap"))
+        .arg("info")
+        .arg(&out)
+        .output()
+        .unwrap();
     assert!(info.status.success());
     let text = String::from_utf8(info.stdout).unwrap();
     for expected in [
@@ -66,17 +80,31 @@ fn build_writes_a_valid_map_and_info_describes_it() {
 
     // Without the report, info says what it cannot know.
     std::fs::remove_file(report_path(&out)).unwrap();
-    let info = Command::new(env!("CARGO_BIN_EXE_hfmap")).arg("info").arg(&out).output().unwrap();
+    let info = Command::new(env!("CARGO_BIN_EXE_hfmap"))
+        .arg("info")
+        .arg(&out)
+        .output()
+        .unwrap();
     let text = String::from_utf8(info.stdout).unwrap();
     assert!(text.contains("no build report"), "{text}");
 }
 
 #[test]
 fn build_names_a_missing_model_file() {
-    let Some(dataset) = common::dataset("strecha/fountain-P11") else { return };
+    let Some(dataset) = common::dataset("strecha/fountain-P11") else {
+        return;
+    };
     let tmp = tempfile::tempdir().unwrap();
     let output = Command::new(env!("CARGO_BIN_EXE_hfmap"))
-        .args(["build", "--no-progress", "--width", "320", "--height", "240", "--dataset"])
+        .args([
+            "build",
+            "--no-progress",
+            "--width",
+            "320",
+            "--height",
+            "240",
+            "--dataset",
+        ])
         .arg(&dataset)
         .args(["--model", "/nonexistent/model.onnx", "--out"])
         .arg(tmp.path().join("x.hfmap"))

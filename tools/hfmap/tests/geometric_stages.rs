@@ -28,7 +28,16 @@ fn run(scene: &common::Scene) -> Outcome {
         .collect();
     let matches: Vec<PairMatches> = pairs
         .iter()
-        .map(|&p| match_pair(p, &scene.views, &scene.features, &all_bearings, &MatchParams::default()).unwrap())
+        .map(|&p| {
+            match_pair(
+                p,
+                &scene.views,
+                &scene.features,
+                &all_bearings,
+                &MatchParams::default(),
+            )
+            .unwrap()
+        })
         .collect();
     let (tracks, _) = build_tracks(&scene.features.keypoint_counts(), &matches);
     let (points, _) = triangulate_tracks(
@@ -43,8 +52,11 @@ fn run(scene: &common::Scene) -> Outcome {
 
 /// The single ground-truth point every observation of `point` sees, or `None` if they disagree.
 fn truth_of(scene: &common::Scene, point: &TriangulatedPoint) -> Option<usize> {
-    let ids: Vec<Option<usize>> =
-        point.observations.iter().map(|&(i, k)| scene.truth[i as usize][k as usize]).collect();
+    let ids: Vec<Option<usize>> = point
+        .observations
+        .iter()
+        .map(|&(i, k)| scene.truth[i as usize][k as usize])
+        .collect();
     let first = ids[0]?;
     ids.iter().all(|id| *id == Some(first)).then_some(first)
 }
@@ -54,18 +66,34 @@ fn clean_synthetic_scene_is_recovered_to_a_micrometre() {
     let scene = common::scene(6, 12.0, 300, 40, 7);
     let outcome = run(&scene);
     let seen_twice = (0..scene.points.len())
-        .filter(|&p| (0..scene.views.len()).filter(|&i| scene.keypoint_of(i, p).is_some()).count() >= 2)
+        .filter(|&p| {
+            (0..scene.views.len())
+                .filter(|&i| scene.keypoint_of(i, p).is_some())
+                .count()
+                >= 2
+        })
         .count();
-    assert!(outcome.points.len() as f64 >= 0.95 * seen_twice as f64, "{} of {seen_twice}", outcome.points.len());
+    assert!(
+        outcome.points.len() as f64 >= 0.95 * seen_twice as f64,
+        "{} of {seen_twice}",
+        outcome.points.len()
+    );
     let mut worst: f64 = 0.0;
     for point in &outcome.points {
         let id = truth_of(&scene, point).expect("a track mixes ground-truth points");
         worst = worst.max((point.xyz - scene.points[id]).norm());
     }
     assert!(worst < 1e-6, "worst 3D error {worst}");
-    eprintln!("{} points of {seen_twice} seen twice, worst error {worst:e}", outcome.points.len());
+    eprintln!(
+        "{} points of {seen_twice} seen twice, worst error {worst:e}",
+        outcome.points.len()
+    );
     // Each ground-truth point appears at most once: tracks were merged across all pairs.
-    let mut ids: Vec<usize> = outcome.points.iter().filter_map(|p| truth_of(&scene, p)).collect();
+    let mut ids: Vec<usize> = outcome
+        .points
+        .iter()
+        .filter_map(|p| truth_of(&scene, p))
+        .collect();
     ids.sort_unstable();
     let before = ids.len();
     ids.dedup();
@@ -78,7 +106,10 @@ fn swapped_descriptors_are_rejected_by_the_epipolar_check() {
     // In image 2, exchange the descriptors of 30 pairs of true keypoints: each now matches the
     // other point's observations elsewhere, which lie off its epipolar lines.
     let dim = scene.features.dim;
-    let true_kps: Vec<usize> = (0..scene.truth[2].len()).filter(|&k| scene.truth[2][k].is_some()).take(60).collect();
+    let true_kps: Vec<usize> = (0..scene.truth[2].len())
+        .filter(|&k| scene.truth[2][k].is_some())
+        .take(60)
+        .collect();
     let mut swapped = Vec::new();
     for pair in true_kps.chunks_exact(2) {
         let (a, b) = (pair[0], pair[1]);
@@ -110,11 +141,19 @@ fn swapped_descriptors_are_rejected_by_the_epipolar_check() {
         })
         .count();
     let total_verified: usize = outcome.matches.iter().map(|m| m.verified.len()).sum();
-    assert!(wrong_verified * 100 <= total_verified, "{wrong_verified} wrong of {total_verified} verified");
+    assert!(
+        wrong_verified * 100 <= total_verified,
+        "{wrong_verified} wrong of {total_verified} verified"
+    );
     for point in &outcome.points {
         let id = truth_of(&scene, point).expect("a wrong match survived into a point");
         assert!((point.xyz - scene.points[id]).norm() < 1e-6);
-        assert!(!point.observations.iter().any(|&(i, k)| i == 2 && swapped.contains(&k)));
+        assert!(
+            !point
+                .observations
+                .iter()
+                .any(|&(i, k)| i == 2 && swapped.contains(&k))
+        );
     }
 }
 
@@ -129,7 +168,10 @@ fn an_outlier_on_the_epipolar_line_is_dropped_by_reprojection() {
     // The pixel-space epipolar line needs a pinhole target view (cameras 2 and 5 are OPENCV).
     let target = 3;
     assert!(!scene.views[target].camera.has_distortion_terms());
-    let (k1, kt) = (scene.keypoint_of(1, point).unwrap(), scene.keypoint_of(target, point).unwrap());
+    let (k1, kt) = (
+        scene.keypoint_of(1, point).unwrap(),
+        scene.keypoint_of(target, point).unwrap(),
+    );
     let (v1, vt) = (scene.views[1], scene.views[target]);
     let f = fundamental_from_poses(&v1.camera, &v1.pose, &vt.camera, &vt.pose);
     let p1 = scene.pixel(1, k1);
@@ -139,15 +181,31 @@ fn an_outlier_on_the_epipolar_line_is_dropped_by_reprojection() {
 
     let outcome = run(&scene);
     // The shifted keypoint passes the Sampson check against image 1...
-    let m12 = outcome.matches.iter().find(|m| (m.pair.a, m.pair.b) == (1, target as u32)).unwrap();
-    assert!(m12.verified.iter().any(|v| (v.kp_a, v.kp_b) == (k1 as u32, kt as u32)));
+    let m12 = outcome
+        .matches
+        .iter()
+        .find(|m| (m.pair.a, m.pair.b) == (1, target as u32))
+        .unwrap();
+    assert!(
+        m12.verified
+            .iter()
+            .any(|v| (v.kp_a, v.kp_b) == (k1 as u32, kt as u32))
+    );
     // ...so only triangulation can drop it.
     let recovered = outcome
         .points
         .iter()
-        .find(|p| p.observations.iter().any(|&(i, k)| i == 1 && k == k1 as u32))
+        .find(|p| {
+            p.observations
+                .iter()
+                .any(|&(i, k)| i == 1 && k == k1 as u32)
+        })
         .expect("the point is still triangulated from the other views");
-    assert!(!recovered.observations.contains(&(target as u32, kt as u32)), "{:?}", recovered.observations);
+    assert!(
+        !recovered.observations.contains(&(target as u32, kt as u32)),
+        "{:?}",
+        recovered.observations
+    );
     assert!(recovered.observations.len() >= 4);
     assert!((recovered.xyz - scene.points[point]).norm() < 1e-6);
 }

@@ -13,29 +13,54 @@ use hfmap::input::{SceneSource, load_references};
 
 #[test]
 fn a_dataset_folder_yields_its_references_in_list_order() {
-    let Some(dir) = common::dataset("strecha/fountain-P11") else { return };
+    let Some(dir) = common::dataset("strecha/fountain-P11") else {
+        return;
+    };
     let set = load_references(&[SceneSource::dataset(&dir).unwrap()]).unwrap();
     let list = hfloc_map::read_name_list(dir.join("references.txt")).unwrap();
-    assert_eq!(set.images.iter().map(|i| i.name.as_str()).collect::<Vec<_>>(), list);
+    assert_eq!(
+        set.images
+            .iter()
+            .map(|i| i.name.as_str())
+            .collect::<Vec<_>>(),
+        list
+    );
     assert_eq!(set.cameras.len(), 1);
     assert!(set.images.iter().all(|i| i.path.is_file() && i.camera == 0));
 }
 
 #[test]
 fn joint_datasets_prefix_names_and_keep_cameras_per_scene() {
-    let (Some(a), Some(b)) = (common::dataset("strecha/fountain-P11"), common::dataset("strecha/Herz-Jesus-P8")) else {
+    let (Some(a), Some(b)) = (
+        common::dataset("strecha/fountain-P11"),
+        common::dataset("strecha/Herz-Jesus-P8"),
+    ) else {
         return;
     };
-    let set = load_references(&[SceneSource::dataset(&a).unwrap(), SceneSource::dataset(&b).unwrap()]).unwrap();
+    let set = load_references(&[
+        SceneSource::dataset(&a).unwrap(),
+        SceneSource::dataset(&b).unwrap(),
+    ])
+    .unwrap();
     assert_eq!(set.scenes, vec!["fountain-P11", "Herz-Jesus-P8"]);
     assert_eq!(set.cameras.len(), 2, "both scenes' camera 1 stay distinct");
-    assert!(set.images.iter().any(|i| i.name == "fountain-P11/0000.jpg" && i.camera == 0 && i.view.scene == 0));
-    assert!(set.images.iter().any(|i| i.name == "Herz-Jesus-P8/0000.jpg" && i.camera == 1 && i.view.scene == 1));
+    assert!(
+        set.images
+            .iter()
+            .any(|i| i.name == "fountain-P11/0000.jpg" && i.camera == 0 && i.view.scene == 0)
+    );
+    assert!(
+        set.images
+            .iter()
+            .any(|i| i.name == "Herz-Jesus-P8/0000.jpg" && i.camera == 1 && i.view.scene == 1)
+    );
 }
 
 #[test]
 fn the_same_dataset_twice_is_refused() {
-    let Some(a) = common::dataset("strecha/fountain-P11") else { return };
+    let Some(a) = common::dataset("strecha/fountain-P11") else {
+        return;
+    };
     let s = SceneSource::dataset(&a).unwrap();
     let e = load_references(&[s.clone(), s]).unwrap_err();
     assert!(matches!(e, BuildError::DuplicateSceneName { .. }), "{e}");
@@ -43,7 +68,9 @@ fn the_same_dataset_twice_is_refused() {
 
 #[test]
 fn binary_models_read_like_text_ones() {
-    let Some(dir) = common::dataset("strecha/fountain-P11") else { return };
+    let Some(dir) = common::dataset("strecha/fountain-P11") else {
+        return;
+    };
     let tmp = tempfile::tempdir().unwrap();
     write_model_binary(tmp.path(), &read_model(&dir).unwrap()).unwrap();
     let text = load_references(&[SceneSource::dataset(&dir).unwrap()]).unwrap();
@@ -75,22 +102,34 @@ fn scene_without_images(references: &str) -> Option<(tempfile::TempDir, SceneSou
 
 #[test]
 fn a_missing_image_file_is_named() {
-    let Some((_tmp, source)) = scene_without_images("0000.jpg\n") else { return };
+    let Some((_tmp, source)) = scene_without_images("0000.jpg\n") else {
+        return;
+    };
     let e = load_references(&[source]).unwrap_err().to_string();
-    assert!(e.contains("0000.jpg") && e.contains("does not exist"), "{e}");
+    assert!(
+        e.contains("0000.jpg") && e.contains("does not exist"),
+        "{e}"
+    );
 }
 
 #[test]
 fn a_reference_missing_from_the_model_is_named() {
-    let Some((_tmp, source)) = scene_without_images("0000.jpg\nnot-in-model.jpg\n") else { return };
+    let Some((_tmp, source)) = scene_without_images("0000.jpg\nnot-in-model.jpg\n") else {
+        return;
+    };
     fs::write(source.images_dir.join("0000.jpg"), b"").unwrap();
     let e = load_references(&[source]).unwrap_err().to_string();
-    assert!(e.contains("not-in-model.jpg") && e.contains("references.txt"), "{e}");
+    assert!(
+        e.contains("not-in-model.jpg") && e.contains("references.txt"),
+        "{e}"
+    );
 }
 
 #[test]
 fn an_unreadable_reference_list_is_named() {
-    let Some((_tmp, mut source)) = scene_without_images("") else { return };
+    let Some((_tmp, mut source)) = scene_without_images("") else {
+        return;
+    };
     source.references = Some(source.colmap_dir.join("no-such-list.txt"));
     let e = load_references(&[source]).unwrap_err().to_string();
     assert!(e.contains("no-such-list.txt"), "{e}");
@@ -98,8 +137,14 @@ fn an_unreadable_reference_list_is_named() {
 
 #[test]
 fn an_image_with_an_undefined_camera_is_named() {
-    let Some((tmp, source)) = scene_without_images("0000.jpg\n") else { return };
-    fs::write(tmp.path().join("cameras.txt"), "7 PINHOLE 1024 683 900 900 512 341\n").unwrap();
+    let Some((tmp, source)) = scene_without_images("0000.jpg\n") else {
+        return;
+    };
+    fs::write(
+        tmp.path().join("cameras.txt"),
+        "7 PINHOLE 1024 683 900 900 512 341\n",
+    )
+    .unwrap();
     let e = load_references(&[source]).unwrap_err().to_string();
     assert!(e.contains("camera") && e.contains("images.txt"), "{e}");
 }

@@ -135,6 +135,15 @@ def build_global(preset: str, config: global_teacher.GlobalConfig, manifest: dic
                       "sha256": sha256(path), "max_abs_diff_vs_pytorch": error}
 
 
+def _plain(value):
+    """JSON fallback for numpy scalars in the measurements."""
+    if isinstance(value, (np.integer, np.bool_)):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    raise TypeError(f"cannot serialise {type(value).__name__}")
+
+
 def _size_of(name: str) -> tuple[int, int]:
     height, width = name.rsplit("-", 1)[1].split(".")[0].split("x")
     return int(height), int(width)
@@ -212,7 +221,7 @@ def main(argv: list[str]) -> int:
                     MANIFEST.write_text(json.dumps(manifest, indent=1))
         if args.measure:
             results = measure(global_names, list(DISK_SIZES), args.runs)
-            MEASUREMENTS.write_text(json.dumps(results, indent=1))
+            MEASUREMENTS.write_text(json.dumps(results, indent=1, default=_plain))
             log(f"wrote {MEASUREMENTS}")
     except TeacherError as err:
         print(f"error: {err}", file=sys.stderr)

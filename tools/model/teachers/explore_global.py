@@ -3,17 +3,15 @@
 Not part of the build: it records how the shipped configuration was chosen. Clusters and PCA are
 fitted on a training-pool subset only; the evaluation scenes are only scored.
 
-    .venv/bin/python -m teachers.explore_global --images 1200   # from tools/model
+    ../../.venv/bin/python -W ignore -m teachers.explore_global --images 800   # from tools/model
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import pathlib
 import sys
 
-import numpy as np
 import torch
 from torch import nn
 

@@ -240,13 +240,18 @@ def fit_projection(descriptors: torch.Tensor, dims: int, whitening: str) -> Proj
         raise TeacherError(f"cannot fit {dims} PCA components from {count} samples of width {width}")
     mean = data.mean(dim=0)
     centred = data - mean
-    # The Gram route: count << width, so eigen-decompose the count x count matrix.
-    gram = centred @ centred.T / (count - 1)
-    eigenvalues, eigenvectors = torch.linalg.eigh(gram)
-    order = torch.argsort(eigenvalues, descending=True)[:dims]
+    if count < width:
+        # The Gram route (VLAD: count << width): eigen-decompose the count x count matrix.
+        gram = centred @ centred.T / (count - 1)
+        eigenvalues, eigenvectors = torch.linalg.eigh(gram)
+        order = torch.argsort(eigenvalues, descending=True)[:dims]
+        components = centred.T @ eigenvectors[:, order]  # [width, dims], along principal axes
+        components = components / torch.linalg.norm(components, dim=0, keepdim=True)
+    else:
+        eigenvalues, eigenvectors = torch.linalg.eigh(centred.T @ centred / (count - 1))
+        order = torch.argsort(eigenvalues, descending=True)[:dims]
+        components = eigenvectors[:, order]
     eigenvalues = eigenvalues[order].clamp(min=1e-12)
-    components = centred.T @ eigenvectors[:, order]  # [width, dims], columns along principal axes
-    components = components / torch.linalg.norm(components, dim=0, keepdim=True)
     if whitening == "none":
         scale = torch.ones_like(eigenvalues)
     elif whitening == "pca":

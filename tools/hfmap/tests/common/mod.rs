@@ -31,7 +31,13 @@ pub fn pinhole() -> Camera {
 }
 
 pub fn opencv() -> Camera {
-    Camera::from_colmap("OPENCV", 800, 600, &[690.0, 700.0, 405.0, 295.0, -0.08, 0.01, 0.0008, -0.0005]).unwrap()
+    Camera::from_colmap(
+        "OPENCV",
+        800,
+        600,
+        &[690.0, 700.0, 405.0, 295.0, -0.08, 0.01, 0.0008, -0.0005],
+    )
+    .unwrap()
 }
 
 fn unit(rng: &mut Rng, dim: usize) -> Vec<f32> {
@@ -42,7 +48,10 @@ fn unit(rng: &mut Rng, dim: usize) -> Vec<f32> {
 }
 
 fn noisy(rng: &mut Rng, base: &[f32], noise: f32) -> Vec<f32> {
-    let mut v: Vec<f32> = base.iter().map(|x| x + noise * rng.uniform(-1.0, 1.0) as f32).collect();
+    let mut v: Vec<f32> = base
+        .iter()
+        .map(|x| x + noise * rng.uniform(-1.0, 1.0) as f32)
+        .collect();
     let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
     v.iter_mut().for_each(|x| *x /= n);
     v
@@ -51,18 +60,34 @@ fn noisy(rng: &mut Rng, base: &[f32], noise: f32) -> Vec<f32> {
 /// `n_cameras` on an arc of radius 5 around the origin (`step_deg` apart, every third camera
 /// with lens distortion), `n_points` in a 4 × 3 × 2 box at the origin, `distractors` random
 /// keypoints per image. Keypoint order is shuffled per image.
-pub fn scene(n_cameras: usize, step_deg: f64, n_points: usize, distractors: usize, seed: u64) -> Scene {
+pub fn scene(
+    n_cameras: usize,
+    step_deg: f64,
+    n_points: usize,
+    distractors: usize,
+    seed: u64,
+) -> Scene {
     let mut rng = Rng::new(seed);
     let views: Vec<View> = (0..n_cameras)
         .map(|k| {
             let yaw = (k as f64 - (n_cameras as f64 - 1.0) / 2.0) * step_deg.to_radians();
             let center = Point3::new(5.0 * yaw.sin(), 0.2 * (k % 2) as f64, -5.0 * yaw.cos());
             let camera = if k % 3 == 2 { opencv() } else { pinhole() };
-            View { camera, pose: looking_at_origin(center), scene: 0 }
+            View {
+                camera,
+                pose: looking_at_origin(center),
+                scene: 0,
+            }
         })
         .collect();
     let points: Vec<Vector3<f64>> = (0..n_points)
-        .map(|_| Vector3::new(rng.uniform(-2.0, 2.0), rng.uniform(-1.5, 1.5), rng.uniform(-1.0, 1.0)))
+        .map(|_| {
+            Vector3::new(
+                rng.uniform(-2.0, 2.0),
+                rng.uniform(-1.5, 1.5),
+                rng.uniform(-1.0, 1.0),
+            )
+        })
         .collect();
     let bases: Vec<Vec<f32>> = (0..n_points).map(|_| unit(&mut rng, DIM)).collect();
     let mut images = Vec::new();
@@ -70,13 +95,22 @@ pub fn scene(n_cameras: usize, step_deg: f64, n_points: usize, distractors: usiz
     for view in &views {
         let mut entries: Vec<([f32; 2], Vec<f32>, Option<usize>)> = Vec::new();
         for (p, point) in points.iter().enumerate() {
-            let Some(px) = view.camera.project(&view.pose.transform_vector(point)) else { continue };
+            let Some(px) = view.camera.project(&view.pose.transform_vector(point)) else {
+                continue;
+            };
             if view.camera.contains_pixel(&px) {
-                entries.push(([px.x as f32, px.y as f32], noisy(&mut rng, &bases[p], 0.02), Some(p)));
+                entries.push((
+                    [px.x as f32, px.y as f32],
+                    noisy(&mut rng, &bases[p], 0.02),
+                    Some(p),
+                ));
             }
         }
         for _ in 0..distractors {
-            let xy = [rng.uniform(0.0, 800.0) as f32, rng.uniform(0.0, 600.0) as f32];
+            let xy = [
+                rng.uniform(0.0, 800.0) as f32,
+                rng.uniform(0.0, 600.0) as f32,
+            ];
             entries.push((xy, unit(&mut rng, DIM), None));
         }
         // Fisher-Yates with the deterministic generator.
@@ -95,7 +129,16 @@ pub fn scene(n_cameras: usize, step_deg: f64, n_points: usize, distractors: usiz
         images.push(f);
         truth.push(t);
     }
-    Scene { views, points, features: FeatureSet { dim: DIM, global_dim: 2, images }, truth }
+    Scene {
+        views,
+        points,
+        features: FeatureSet {
+            dim: DIM,
+            global_dim: 2,
+            images,
+        },
+        truth,
+    }
 }
 
 impl Scene {
@@ -131,11 +174,16 @@ pub fn dataset(relative: &str) -> Option<std::path::PathBuf> {
 
 /// A file under the repository's `build/` folder (generated models), if present.
 pub fn build_file(relative: &str) -> Option<std::path::PathBuf> {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../build").join(relative);
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../build")
+        .join(relative);
     if path.is_file() {
         Some(path)
     } else {
-        eprintln!("skipping: {} not found (generate it with tools/model)", path.display());
+        eprintln!(
+            "skipping: {} not found (generate it with tools/model)",
+            path.display()
+        );
         None
     }
 }

@@ -1,0 +1,180 @@
+//! The `hfmap eval` subcommand's arguments, kept here so `main.rs` only dispatches.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use hfloc_core::ransac::PnpRansacConfig;
+use hfloc_net::{DetectorConfig, ModelConfig, declared_input_size};
+use hfloc_runtime::localizer::LocalizerConfig;
+
+use super::night::NightParams;
+use super::{Condition, EvalConfig, find_scenes, run_eval};
+use crate::extract::ExtractorSpec;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ConditionArg {
+    Day,
+    Night,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Scene folder (COLMAP model, images/, references.txt, queries.txt) or a folder holding
+    /// scenes up to two levels down; repeatable.
+    #[arg(long, required = true)]
+    pub dataset: Vec<PathBuf>,
+    /// HF-Net ONNX model, or the local-feature model of the two-network configuration.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Global-descriptor ONNX model (two-network configuration).
+    #[arg(long)]
+    pub global_model: Option<PathBuf>,
+    /// Prebuilt map (one scene only); default: build one per scene into <out>/maps/.
+    #[arg(long)]
+    pub map: Option<PathBuf>,
+    /// Network input width; default: the model's declared size, else 640.
+    #[arg(long)]
+    pub width: Option<usize>,
+    /// Network input height; default: the model's declared size, else 480.
+    #[arg(long)]
+    pub height: Option<usize>,
+    /// Query conditions, comma-separated: day (as recorded), night (degraded).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "day")]
+    pub conditions: Vec<ConditionArg>,
+    /// Another method's results.csv to merge into the tables and the plot; repeatable.
+    #[arg(long)]
+    pub baseline: Vec<PathBuf>,
+    /// Name of this method in the tables.
+    #[arg(long, default_value = "hfloc")]
+    pub method: String,
+    /// Keypoints kept per image after NMS (map and queries).
+    #[arg(long, default_value_t = DetectorConfig::default().max_keypoints)]
+    pub max_keypoints: usize,
+    /// Inference threads of the localizer.
+    #[arg(long, default_value_t = 1)]
+    pub inference_threads: usize,
+    /// Worker threads of the map build; default: every core.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Prior frames retrieved per query.
+    #[arg(long, default_value_t = LocalizerConfig::default().num_priors)]
+    pub num_priors: usize,
+    /// RANSAC reprojection threshold in pixels.
+    #[arg(long, default_value_t = 12.0)]
+    pub ransac_threshold: f64,
+    /// Inliers needed to accept a pose.
+    #[arg(long, default_value_t = 12)]
+    pub min_inliers: usize,
+    /// Night darkening exponent.
+    #[arg(long, default_value_t = NightParams::default().gamma)]
+    pub night_gamma: f64,
+    /// Night sensor noise, 8-bit levels.
+    #[arg(long, default_value_t = NightParams::default().noise_sigma)]
+    pub night_noise: f64,
+    /// Night blur, pixels.
+    #[arg(long, default_value_t = NightParams::default().blur_sigma)]
+    pub night_blur: f64,
+    /// Skip the per-query match figures.
+    #[arg(long)]
+    pub no_match_figures: bool,
+    /// Report folder.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// `--width/--height` if given, else the size the ONNX file declares, else `fallback`.
+fn input_size(
+    model: &Path,
+    width: Option<usize>,
+    height: Option<usize>,
+    fallback: (usize, usize),
+) -> Result<(usize, usize)> {
+    if let (Some(w), Some(h)) = (width, height) {
+        return Ok((w, h));
+    }
+    let declared = declared_input_size(model)
+        .with_context(|| format!("reading the input size of {}", model.display()))?;
+    let (w, h) = declared.map(|(h, w)| (w, h)).unwrap_or(fallback);
+    Ok((width.unwrap_or(w), height.unwrap_or(h)))
+}
+
+/// Runs `hfmap eval` and logs where the outputs are.
+pub fn run(args: &EvalArgs) -> Result<()> {
+    let scenes = find_scenes(&args.dataset)?;
+    let (width, height) = input_size(&args.model, args.width, args.height, (640, 480))?;
+    let (global_width, global_height) = match &args.global_model {
+        Some(path) => input_size(path, None, None, (width, height))?,
+        None => (width, height),
+    };
+    let mut conditions = Vec::new();
+    for c in &args.conditions {
+        let c = match c {
+            ConditionArg::Day => Condition::Day,
+            ConditionArg::Night => Condition::Night,
+        };
+        if !conditions.contains(&c) {
+            conditions.push(c);
+        }
+    }
+    let defaults = LocalizerConfig::default();
+    let config = EvalConfig {
+        scenes,
+        map: args.map.clone(),
+        extractor: ExtractorSpec {
+            model: args.model.clone(),
+            global_model: args.global_model.clone(),
+            local: ModelConfig {
+                width,
+                height,
+                threads: 1,
+            },
+            global: ModelConfig {
+                width: global_width,
+                height: global_height,
+                threads: 1,
+            },
+            detector: DetectorConfig {
+                max_keypoints: args.max_keypoints,
+                ..DetectorConfig::default()
+            },
+        },
+        inference_threads: args.inference_threads,
+        build_threads: args
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+        localizer: LocalizerConfig {
+            num_priors: args.num_priors,
+            ransac: PnpRansacConfig {
+                reprojection_threshold_px: args.ransac_threshold,
+                min_inliers: args.min_inliers,
+                ..defaults.ransac
+            },
+            temporal_prior: false,
+            ..defaults
+        },
+        conditions,
+        night: NightParams {
+            gamma: args.night_gamma,
+            noise_sigma: args.night_noise,
+            blur_sigma: args.night_blur,
+            ..NightParams::default()
+        },
+        baselines: args.baseline.clone(),
+        method: args.method.clone(),
+        out: args.out.clone(),
+        match_figures: !args.no_match_figures,
+    };
+    let outcome =
+        run_eval(&config).with_context(|| format!("evaluating into {}", args.out.display()))?;
+    let localized = outcome.records.iter().filter(|r| r.is_localized()).count();
+    log::info!(
+        "{localized} of {} queries localized; report {}, results {}, plot {}, {} match figures",
+        outcome.records.len(),
+        outcome.report.display(),
+        outcome.results.display(),
+        outcome.plot.display(),
+        outcome.match_figures.len()
+    );
+    Ok(())
+}

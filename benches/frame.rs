@@ -12,7 +12,10 @@
 //!
 //! Real maps (`build/maps/**/*.hfmap`, and `$HFLOC_BENCH_MAPS`) are benched too when the
 //! model files they were built with are under `build/models/` (matched by the identity
-//! recorded in the map).
+//! recorded in the map), each with the first query of its own scene (the map's file stem:
+//! `fountain-P11.hfmap` takes fountain-P11's query; a joint map such as `strecha.hfmap`
+//! takes fountain-P11's). By default only Strecha maps run (their frames take seconds with
+//! the DISK teacher at 640x480); `HFLOC_BENCH_LARGE=1` runs every map found.
 //!
 //! Criterion times the whole call; each case also prints the median per stage over 20
 //! frames in the paper's columns (features, global, covis, local matching, PnP, total) and
@@ -38,6 +41,9 @@ const MODELS: &[(&str, &str, usize, usize)] = &[
 const REDUCED_DIM: usize = 256;
 const OUTLIER_RATIO: f64 = 0.4;
 const STAGE_FRAMES: usize = 20;
+/// Frames for the stage medians when one frame takes longer than a second.
+const SLOW_STAGE_FRAMES: usize = 5;
+const STRECHA_SCENES: &[&str] = &["fountain-P11", "Herz-Jesus-P8", "strecha"];
 
 fn load_extractor(path: &Path, global: Option<&Path>, width: usize, height: usize) -> Result<FeatureExtractor, FixtureError> {
     let config = ModelConfig { height, width, threads: 1 };
@@ -169,12 +175,20 @@ fn run_case(c: &mut Criterion, case: &str, data: Option<&MapData>, map_file: Opt
     };
     let map = Map::open_with(&path, OpenOptions { verify_checksum: false })?;
     let mut localizer = Localizer::new(map.view(), extractor, LocalizerConfig::default()).map_err(|e| FixtureError::Invalid(e.to_string()))?;
-    let frames = if support::measuring() { STAGE_FRAMES } else { 1 };
-    // Two warm-up frames, then the medians.
-    stage_medians(case, &mut localizer, query, 2.min(frames))?;
+    // Warm-up frames (one when a frame takes seconds), then the medians.
+    let warm = stage_medians(case, &mut localizer, query, 1)?;
+    let slow = warm.total > 1000.0;
+    if !slow {
+        stage_medians(case, &mut localizer, query, 1)?;
+    }
+    let frames = match (support::measuring(), slow) {
+        (false, _) => 1,
+        (true, false) => STAGE_FRAMES,
+        (true, true) => SLOW_STAGE_FRAMES,
+    };
     let row = stage_medians(case, &mut localizer, query, frames)?;
     if support::measuring() {
-        eprintln!("frame/{case}: stages (ms) {}", row.markdown());
+        eprintln!("frame/{case}: stages (ms) over {frames} frames {}", row.markdown());
     }
     rows.push(row);
     let image = &query.image;
@@ -235,7 +249,16 @@ fn models_for(identity: &str) -> Option<(PathBuf, Option<PathBuf>)> {
     Some((local, global))
 }
 
-fn real_map_case(c: &mut Criterion, path: &Path, query: &StrechaQuery, rows: &mut Vec<StageRow>) -> Result<(), FixtureError> {
+fn real_map_case(c: &mut Criterion, path: &Path, rows: &mut Vec<StageRow>) -> Result<(), FixtureError> {
+    let name = path.file_stem().and_then(|n| n.to_str()).unwrap_or("map");
+    if !support::large() && !STRECHA_SCENES.contains(&name) {
+        return Err(FixtureError::Invalid("not a Strecha map (HFLOC_BENCH_LARGE=1 runs every map)".into()));
+    }
+    // A joint map (no dataset of that name) takes the first Strecha query.
+    let query = match support::scene_dir(name) {
+        Some(_) => support::scene_query(name)?,
+        None => support::strecha_query()?,
+    };
     let map = Map::open_with(path, OpenOptions { verify_checksum: false })?;
     let params = map.view().params();
     let identity = params.model_name().to_owned();
@@ -250,8 +273,7 @@ fn real_map_case(c: &mut Criterion, path: &Path, query: &StrechaQuery, rows: &mu
             extractor.models().identity()
         )));
     }
-    let name = path.file_stem().and_then(|n| n.to_str()).unwrap_or("map");
-    run_case(c, &format!("real_{name}/{width}x{height}"), None, Some(path), extractor, query, rows)
+    run_case(c, &format!("real_{name}_{}/{width}x{height}", query.name.trim_end_matches(".jpg").trim_end_matches(".png")), None, Some(path), extractor, &query, rows)
 }
 
 fn frame(c: &mut Criterion) {
@@ -283,12 +305,14 @@ fn frame(c: &mut Criterion) {
             }
         }
     }
-    let maps = real_maps();
-    if maps.is_empty() {
+    let maps = if support::measuring() { real_maps() } else { Vec::new() };
+    if !support::measuring() {
+        support::skip("frame/real_*", "real maps are benched only when measuring (--bench)");
+    } else if maps.is_empty() {
         support::skip("frame/real_*", "no build/maps/**/*.hfmap (nor $HFLOC_BENCH_MAPS)");
     }
     for path in maps {
-        if let Err(e) = real_map_case(c, &path, &query, &mut rows) {
+        if let Err(e) = real_map_case(c, &path, &mut rows) {
             support::skip(&format!("frame/real {}", path.display()), e);
         }
     }
@@ -306,7 +330,7 @@ fn write_stage_table(rows: &[StageRow]) {
         table.push_str(&row.markdown());
         table.push('\n');
     }
-    eprintln!("median ms per stage over {STAGE_FRAMES} frames:\n{table}");
+    eprintln!("median ms per stage ({STAGE_FRAMES} frames; {SLOW_STAGE_FRAMES} for frames over a second):\n{table}");
     let dir = support::report_dir();
     let path = dir.join("frame_stages.md");
     if let Err(e) = std::fs::create_dir_all(&dir).and_then(|()| std::fs::write(&path, table)) {

@@ -108,28 +108,37 @@ fn inference(c: &mut Criterion) {
             }
         };
         bench_model(&mut slow, &format!("{name}/{width}x{height}"), &global, width, height);
+        if (width, height) != (320, 240) {
+            // The two-network configuration runs both at the local model's size when it can.
+            bench_model(&mut slow, &format!("{name}/320x240"), &global, 320, 240);
+        }
         two_network(&mut slow, &global, &name);
     }
     slow.finish();
 }
 
-/// DISK at 320x240 plus `global`, through the extractor on the Strecha query.
+/// DISK at 320x240 plus `global` (at 320x240 when its graph accepts that size, else at the
+/// size it declares), through the extractor on the Strecha query.
 fn two_network(group: &mut BenchmarkGroup<'_, WallTime>, global: &Path, name: &str) {
-    let id = format!("extract_disk+{name}/320x240");
     let setup = || -> Result<_, support::FixtureError> {
         let local = support::existing("build/models/teachers/disk-240x320.onnx")?;
-        let (gh, gw) = declared_input_size(global)?.unwrap_or((240, 320));
-        let models = ModelSet::load(
-            &local,
-            &ModelConfig { height: 240, width: 320, threads: 1 },
-            Some((global, &ModelConfig { height: gh, width: gw, threads: 1 })),
-        )?;
+        let local_config = ModelConfig { height: 240, width: 320, threads: 1 };
+        let small = ModelSet::load(&local, &local_config, Some((global, &local_config)));
+        let (models, global_size) = match small {
+            Ok(models) => (models, (320, 240)),
+            Err(_) => {
+                let (gh, gw) = declared_input_size(global)?.unwrap_or((480, 640));
+                let config = ModelConfig { height: gh, width: gw, threads: 1 };
+                (ModelSet::load(&local, &local_config, Some((global, &config)))?, (gw, gh))
+            }
+        };
         let extractor = FeatureExtractor::new(models, DetectorConfig::default())?;
         let query = support::strecha_query()?;
-        Ok((extractor, query))
+        Ok((extractor, query, global_size))
     };
     match setup() {
-        Ok((mut extractor, query)) => {
+        Ok((mut extractor, query, (gw, gh))) => {
+            let id = format!("extract_disk_320x240+{name}_{gw}x{gh}");
             let mut features = extractor.new_features();
             let image = &query.image;
             let mut run = || extractor.extract(&image.pixels, image.width, image.height, image.width, &mut features);
@@ -138,7 +147,7 @@ fn two_network(group: &mut BenchmarkGroup<'_, WallTime>, global: &Path, name: &s
             }
             group.bench_function(id, |b| b.iter(&mut run));
         }
-        Err(e) => support::skip(&id, e),
+        Err(e) => support::skip(&format!("inference_slow/extract_disk+{name}"), e),
     }
 }
 

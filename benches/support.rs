@@ -239,7 +239,27 @@ pub struct StrechaQuery {
 
 /// The first query of fountain-P11 (`maps/fountain-P11/queries.txt`).
 pub fn strecha_query() -> Result<StrechaQuery, FixtureError> {
-    let dir = root().join("maps/fountain-P11");
+    scene_query("fountain-P11")
+}
+
+/// The folder of dataset `scene`: `maps/<scene>` in the repository, else
+/// `../shared/datasets/<group>/<scene>` beside it.
+pub fn scene_dir(scene: &str) -> Option<PathBuf> {
+    let local = root().join("maps").join(scene);
+    if local.join("queries.txt").is_file() {
+        return Some(local);
+    }
+    let shared = root().join("../shared/datasets");
+    std::fs::read_dir(&shared)
+        .ok()?
+        .filter_map(Result::ok)
+        .map(|group| group.path().join(scene))
+        .find(|dir| dir.join("queries.txt").is_file())
+}
+
+/// The first query of dataset `scene` (see [`scene_dir`]) with its ground truth.
+pub fn scene_query(scene: &str) -> Result<StrechaQuery, FixtureError> {
+    let dir = scene_dir(scene).ok_or_else(|| FixtureError::Missing { path: root().join("maps").join(scene) })?;
     let queries = dir.join("queries.txt");
     let names = hfloc_map::read_name_list(&queries)?;
     let name = names

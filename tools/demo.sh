@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The main job on the bundled scene: set up, build the teachers (the paper's two-network
-# configuration: DISK local features + a NetVLAD global descriptor), compile a map of
-# maps/fountain-P11 from its references, localize its queries and score them.
+# configuration: DISK local features + a global descriptor), compile a map of
+# maps/fountain-P11 from its references, localize its queries with the device binary, and
+# evaluate against the ground truth, day and night.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
@@ -30,3 +31,9 @@ log "localizing $scene/queries.txt"
 "$bin/hfloc" localize --map "$out/fountain-P11.hfmap" --model "$local_model" --global-model "$global_model" \
   --camera "$scene/cameras.txt" --images "$scene/images" --list "$scene/queries.txt" --out "$out/poses.txt"
 cat "$out/poses.txt"
+
+log "evaluating against the ground truth (recall and timing tables)"
+"$bin/hfmap" eval --dataset "$scene" --map "$out/fountain-P11.hfmap" --model "$local_model" \
+  --global-model "$global_model" "${size[@]}" --conditions day,night --out "$out/eval"
+cat "$out/eval/report.md"
+log "report, results.csv, cumulative_errors.png and match figures in $out/eval"

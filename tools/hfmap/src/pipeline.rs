@@ -227,6 +227,21 @@ pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
             .collect()
     });
     let matched = matched.into_iter().collect::<Result<Vec<_>, _>>()?;
+    for m in &matched {
+        log::debug!(
+            "pair {} - {}: {} putative, {} verified{}{}",
+            references.images[m.pair.a as usize].name,
+            references.images[m.pair.b as usize].name,
+            m.putative,
+            m.verified.len(),
+            if m.pair.by_pose { ", by pose" } else { "" },
+            if m.pair.by_retrieval {
+                ", by retrieval"
+            } else {
+                ""
+            },
+        );
+    }
     let putative: usize = matched.iter().map(|m| m.putative).sum();
     let verified: usize = matched.iter().map(|m| m.verified.len()).sum();
     let matching_seconds = t_match.elapsed().as_secs_f64();

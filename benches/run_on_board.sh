@@ -113,6 +113,21 @@ for dir in build/models/test build/models/test-480x640 build/models/teachers map
       "$dir/" "$stage/$dir/" 2>/dev/null || cp -r "$dir" "$stage/$(dirname "$dir")/"
   fi
 done
+# Real maps are localized with a query of their own scene: stage each scene's COLMAP text
+# files and query images under maps/<scene> (where the frame bench looks first).
+for map in build/maps/*.hfmap; do
+  [ -e "$map" ] || continue
+  scene=$(basename "$map" .hfmap)
+  for dir in maps/"$scene" ../shared/datasets/*/"$scene"; do
+    if [ -f "$dir/queries.txt" ] && [ ! -d "$stage/maps/$scene" ]; then
+      mkdir -p "$stage/maps/$scene/images"
+      cp "$dir"/*.txt "$stage/maps/$scene/"
+      while read -r query; do
+        [ -n "$query" ] && cp "$dir/images/$query" "$stage/maps/$scene/images/"
+      done < "$dir/queries.txt"
+    fi
+  done
+done
 echo "staged $(du -sh "$stage" | cut -f1) in $stage: ${names[*]}" >&2
 
 # 3. The script that runs on the board.
@@ -133,11 +148,12 @@ large=${HFLOC_BENCH_LARGE:-0}
 
 # 4. Copy, run, collect.
 ssh_cmd=(ssh "${ssh_opts[@]}" "$host")
+opts=${SSH_OPTS:+$SSH_OPTS }
 commands=(
-  "ssh ${SSH_OPTS:-} $host mkdir -p $remote_dir"
-  "scp ${SSH_OPTS:-} -r $stage/. $host:$remote_dir/"
-  "ssh ${SSH_OPTS:-} $host bash $remote_dir/run.sh"
-  "scp ${SSH_OPTS:-} -r $host:$remote_dir/criterion $host:$remote_dir/logs $out/"
+  "ssh ${opts}$host mkdir -p $remote_dir"
+  "scp ${opts}-r $stage/. $host:$remote_dir/"
+  "ssh ${opts}$host bash $remote_dir/run.sh"
+  "scp ${opts}-r $host:$remote_dir/criterion $host:$remote_dir/logs $out/"
 )
 if [ "$dry_run" = 1 ]; then
   printf 'dry run; would run:\n'

@@ -14,7 +14,7 @@ bash tools/model/teachers/build_teachers.sh
 
 log "building hfloc (the first build compiles tract: about 15 minutes on two cores)"
 cargo build --workspace --locked --quiet
-bin=target/debug
+bin="${CARGO_TARGET_DIR:-target}/debug"
 
 scene=maps/fountain-P11
 size=(--width 640 --height 480)

@@ -15,7 +15,7 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
 cd "$root"
 python=.venv/bin/python
-hfloc=target/debug/hfloc
+hfloc="${CARGO_TARGET_DIR:-target}/debug/hfloc"
 image=maps/fountain-P11/images/0000.jpg
 repeat=${REPEAT:-10}
 models=("$@")

@@ -66,8 +66,12 @@ def blas_name():
         config = np.show_config(mode="dicts")
         blas = config["Build Dependencies"]["blas"]
         return f"{blas.get('name')} {blas.get('version', '')}".strip()
-    except Exception:  # numpy < 1.25 has no dict mode
-        return "see numpy.show_config()"
+    except Exception:  # numpy < 1.25 has no dict mode: name the BLAS library loaded
+        try:
+            libs = sorted({line.split()[-1] for line in open("/proc/self/maps") if "blas" in line.lower()})
+            return ", ".join(libs) or "unknown"
+        except OSError:
+            return "unknown"
 
 
 def row(name, peer, ours):

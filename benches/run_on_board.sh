@@ -68,8 +68,11 @@ if [ "$target" != host ]; then
 fi
 
 # 1. The bench executables, as cargo reports them (one compiler-artifact line per target).
-# Building with --workspace keeps features unified with every other build of the tree.
-cargo_cmd=(cargo test --workspace --benches --no-run "${target_args[@]}" --message-format=json)
+# Building with --workspace keeps features unified with every other build of the tree;
+# `--bench '*'` (not `--benches`, which also builds every library as a bench, hfmap's
+# plotting stack with its C++ and fontconfig build scripts included) builds only what the
+# benches link.
+cargo_cmd=(cargo test --workspace --bench '*' --no-run "${target_args[@]}" --message-format=json)
 echo "building and listing bench binaries: ${cargo_cmd[*]}" >&2
 list=$("${cargo_cmd[@]}" 2>/dev/null | python3 -c '
 import json, sys

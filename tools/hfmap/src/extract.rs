@@ -70,6 +70,19 @@ pub struct ExtractorSpec {
 }
 
 impl ExtractorSpec {
+    /// The spec both `hfmap build` and `hfmap eval` use: each model at its `(width, height)`,
+    /// one tract thread per worker.
+    pub fn new(
+        model: PathBuf,
+        global_model: Option<PathBuf>,
+        local_size: (usize, usize),
+        global_size: (usize, usize),
+        detector: DetectorConfig,
+    ) -> Self {
+        let config = |(width, height): (usize, usize)| ModelConfig { width, height, threads: 1 };
+        Self { model, global_model, local: config(local_size), global: config(global_size), detector }
+    }
+
     fn load(&self) -> Result<FeatureExtractor, BuildError> {
         let single = |c: ModelConfig| ModelConfig { threads: 1, ..c };
         let (local, global) = (single(self.local), single(self.global));

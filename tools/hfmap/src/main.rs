@@ -7,7 +7,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use hfloc_map::map::DescriptorEncoding;
 use hfloc_map::{Map, OpenOptions};
-use hfloc_net::{DetectorConfig, ModelConfig, declared_input_size};
+use hfloc_net::{DetectorConfig, declared_input_size};
 use hfmap::assemble::MAX_PCA_DIM;
 use hfmap::extract::ExtractorSpec;
 use hfmap::info::render_info;
@@ -205,26 +205,18 @@ fn build(args: &BuildArgs) -> Result<()> {
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let config = BuildConfig {
         sources,
-        extractor: ExtractorSpec {
-            model: args.model.clone(),
-            global_model: args.global_model.clone(),
-            local: ModelConfig {
-                width,
-                height,
-                threads: 1,
-            },
-            global: ModelConfig {
-                width: global_width,
-                height: global_height,
-                threads: 1,
-            },
-            detector: DetectorConfig {
+        extractor: ExtractorSpec::new(
+            args.model.clone(),
+            args.global_model.clone(),
+            (width, height),
+            (global_width, global_height),
+            DetectorConfig {
                 nms_radius: args.nms_radius,
                 max_keypoints: args.max_keypoints,
                 threshold: args.keypoint_threshold,
                 ..DetectorConfig::default()
             },
-        },
+        ),
         threads,
         pairs: PairParams {
             max_view_angle_deg: args.max_view_angle,

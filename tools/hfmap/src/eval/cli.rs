@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use hfloc_core::ransac::PnpRansacConfig;
-use hfloc_net::{DetectorConfig, ModelConfig, declared_input_size};
+use hfloc_net::{DetectorConfig, declared_input_size};
 use hfloc_runtime::localizer::LocalizerConfig;
 
 use super::night::NightParams;
@@ -121,24 +121,16 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let config = EvalConfig {
         scenes,
         map: args.map.clone(),
-        extractor: ExtractorSpec {
-            model: args.model.clone(),
-            global_model: args.global_model.clone(),
-            local: ModelConfig {
-                width,
-                height,
-                threads: 1,
-            },
-            global: ModelConfig {
-                width: global_width,
-                height: global_height,
-                threads: 1,
-            },
-            detector: DetectorConfig {
+        extractor: ExtractorSpec::new(
+            args.model.clone(),
+            args.global_model.clone(),
+            (width, height),
+            (global_width, global_height),
+            DetectorConfig {
                 max_keypoints: args.max_keypoints,
                 ..DetectorConfig::default()
             },
-        },
+        ),
         inference_threads: args.inference_threads,
         build_threads: args
             .threads

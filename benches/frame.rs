@@ -224,7 +224,7 @@ fn real_maps() -> Vec<PathBuf> {
 }
 
 /// The model files named by a map's recorded identity (`file:hash[+file:hash]`), found by
-/// file name under `build/models/`.
+/// file name under `build/models/` or `models/` (the committed student).
 fn models_for(identity: &str) -> Option<(PathBuf, Option<PathBuf>)> {
     fn find(dir: &Path, name: &str) -> Option<PathBuf> {
         for entry in std::fs::read_dir(dir).ok()?.filter_map(Result::ok) {
@@ -239,11 +239,12 @@ fn models_for(identity: &str) -> Option<(PathBuf, Option<PathBuf>)> {
         }
         None
     }
-    let models = support::root().join("build/models");
+    let roots = [support::root().join("build/models"), support::root().join("models")];
+    let find_any = |name: &str| roots.iter().find_map(|dir| find(dir, name));
     let mut parts = identity.split('+').map(|part| part.split(':').next().unwrap_or(part));
-    let local = find(&models, parts.next()?)?;
+    let local = find_any(parts.next()?)?;
     let global = match parts.next() {
-        Some(name) => Some(find(&models, name)?),
+        Some(name) => Some(find_any(name)?),
         None => None,
     };
     Some((local, global))

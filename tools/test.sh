@@ -5,4 +5,6 @@ root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 bash tools/setup.sh
 export HFLOC_PYTHON="$root/.venv/bin/python"
+# The model tools' own tests (export, quantisation, distillation maths): about 30 s.
+(cd tools/model && "$HFLOC_PYTHON" -W ignore -m unittest discover -s . -p 'test_*.py')
 cargo test --workspace --all-targets --locked

@@ -179,8 +179,13 @@ def main():
             rec, ids, descriptors = build_reference_model(scene, work, refs, cams, poses, sift_options)
             print(f"{scene.name}: {rec.num_points3D()} points from {len(refs)} references "
                   f"in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-            point_of = {i: np.array([p.point3D_id if p.has_point3D() else -1 for p in rec.image(i).points2D])
-                        for i in ids.values()}
+            # Keypoint index -> 3D point id, from the tracks (the triangulated model's images may
+            # come back without their points2D).
+            point_of = {i: np.full(len(descriptors[i]), -1, dtype=np.int64) for i in ids.values()}
+            for pid, point in rec.points3D.items():
+                for element in point.track.elements:
+                    if element.image_id in point_of:
+                        point_of[element.image_id][element.point2D_idx] = pid
             xyz = {pid: p.xyz for pid, p in rec.points3D.items()}
             for condition in conditions:
                 for name in queries:

@@ -10,8 +10,9 @@ The encoder follows hfnet's ``MOBILENET_DEF``, which differs from stock MobileNe
 (64 and 128 channels instead of 32 and 32) so the local heads get a richer stride-8 feature map.
 Channel counts use TF-slim's depth-multiplier rounding, so width 0.75 gives the paper's network.
 
-Everything is written with plain ONNX-exportable ops at a fixed input size (no Shape ops): the
-runtime (tract) loads the graph with static shapes, and NMS/top-k/sampling happen in Rust.
+Everything is written with plain ONNX-exportable ops and no Shape ops: the file declares its
+export size, the runtime (tract) fixes the size it runs at when it loads the graph (NetVLAD's
+reshapes leave the cell count as -1 for that), and NMS/top-k/sampling happen in Rust.
 """
 
 from __future__ import annotations
@@ -215,12 +216,12 @@ class NetVladHead(nn.Module):
         nn.init.zeros_(self.projection.bias)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        # Static sizes as Python ints so the exported graph has constant Reshapes, no Shape ops.
-        batch, channels, height, width = (int(d) for d in features.shape)
-        cells = height * width
-        logits = self.memberships(features).reshape(batch, self.clusters, cells)
+        # Static sizes as Python ints so the exported graph has constant Reshapes, no Shape ops;
+        # the cell count is -1, so a model exported at one size also runs at another one.
+        batch, channels = (int(d) for d in features.shape[:2])
+        logits = self.memberships(features).reshape(batch, self.clusters, -1)
         assignment = torch.softmax(logits, dim=1)  # over clusters; stays float in int8 models
-        flat = features.reshape(batch, channels, cells)
+        flat = features.reshape(batch, channels, -1)
         # sum_i a_k(x_i) (x_i - c_k) = (A X^T)_k - (sum_i a_k(x_i)) c_k
         weighted_sum = torch.matmul(assignment, flat.transpose(1, 2))  # [B, K, C]
         mass = torch.sum(assignment, dim=2, keepdim=True)  # [B, K, 1]

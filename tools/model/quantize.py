@@ -123,17 +123,31 @@ def load_calibration_images(
     return paths, [load_gray(p, height, width) for p in paths]
 
 
+def depthwise_convolutions(model: onnx.ModelProto) -> Set[str]:
+    """Names of the grouped (depthwise) Conv nodes."""
+    names = set()
+    for node in model.graph.node:
+        if node.op_type == "Conv":
+            group = next((a.i for a in node.attribute if a.name == "group"), 1)
+            if group > 1:
+                names.add(node.name)
+    return names
+
+
 def quantize_int8(
     fp32_path: Path,
     int8_path: Path,
     calibration: Sequence[np.ndarray],
     per_channel: bool = True,
     unsigned_activations: bool = False,
+    float_depthwise: bool = False,
 ) -> None:
     """Quantises fp32_path to int8_path (QOperator, MinMax ranges) and checks the result.
 
     Weights are symmetric int8; activations int8 by default (tract's kernels are i8 x i8, so u8
     activations would be re-offset at every conv) or uint8 (U8S8, onnxruntime's fast x86 path).
+    float_depthwise keeps depthwise convolutions in f32 (mixed precision): tract 0.23 runs an int8
+    depthwise Conv as Im2col plus one GEMM per group, far slower than its f32 depthwise kernel.
     """
     model = onnx.load(str(fp32_path))
     unnamed = [n.op_type for n in model.graph.node if not n.name]
@@ -141,7 +155,10 @@ def quantize_int8(
         raise ValueError(
             f"{fp32_path}: nodes without names ({unnamed[:5]}) cannot be excluded by name"
         )
-    keep_float = sorted(softmax_neighbours(model))
+    keep_float = softmax_neighbours(model)
+    if float_depthwise:
+        keep_float |= depthwise_convolutions(model)
+    keep_float = sorted(keep_float)
     int8_path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="hfloc-quant-") as scratch:
         # quantize_static writes its augmented calibration model next to the output: keep it out.
@@ -159,6 +176,9 @@ def quantize_int8(
             root_logger.setLevel(saved_level)
         quantized = onnx.load(str(staged))
     _drop_unused_opset_imports(quantized)
+    # The quantiser records every intermediate shape for its calibration size; without them the
+    # runtime can run the file at another input size, as it can the fp32 model.
+    del quantized.graph.value_info[:]
     quantized.producer_name = "hfloc tools/model quantize.py"
     quantized.producer_version = ""
     check_int8_graph(quantized)
@@ -253,6 +273,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="U8S8 instead of S8S8 (onnxruntime's fast x86 path)",
     )
+    parser.add_argument(
+        "--float-depthwise",
+        action="store_true",
+        help="mixed precision: depthwise convolutions stay f32 (tract's fast depthwise kernel)",
+    )
     args = parser.parse_args(argv)
     try:
         height, width = input_size(onnx.load(str(args.model), load_external_data=False))
@@ -263,6 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             images,
             per_channel=not args.per_tensor,
             unsigned_activations=args.uint8_activations,
+            float_depthwise=args.float_depthwise,
         )
     except (ValueError, OSError) as error:
         print(f"quantize.py: error: {error}", file=sys.stderr)

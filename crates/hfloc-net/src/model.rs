@@ -104,6 +104,11 @@ impl Model {
         model
             .set_input_fact(0, f32::fact([1, 1, config.height, config.width]).into())
             .map_err(load_err)?;
+        // The output shapes an exporter declares hold for its own input size only; dropping them
+        // lets one file run at any configured size (the contract checks the shapes below).
+        for index in 0..output_names.len() {
+            model.set_output_fact(index, InferenceFact::default()).map_err(load_err)?;
+        }
         let typed = model.into_optimized().map_err(load_err)?;
 
         let mut outputs = Vec::with_capacity(output_names.len());

@@ -1,4 +1,5 @@
 //! Models that break the contract fail at load with a message naming what is wrong.
+#![allow(clippy::unwrap_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

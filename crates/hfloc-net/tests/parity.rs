@@ -2,6 +2,7 @@
 //!
 //! Needs the generated test models (`tools/setup.sh` writes them to `build/models/test`) and
 //! the project's Python venv with onnxruntime (`HFLOC_PYTHON`, default `.venv/bin/python`).
+#![allow(clippy::unwrap_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -137,4 +138,36 @@ fn int8_model_agrees_with_onnxruntime_within_quantisation_tolerance() {
     assert!(a.keypoint_probability_max_diff < 0.05);
     assert!(a.local_mean_cosine > 0.99);
     assert!(a.global_cosine > 0.99);
+}
+
+/// An exporter declares one input size, but one file serves every board: the same test model
+/// runs at twice its declared size with outputs shaped for that size and unit descriptors.
+#[test]
+fn hfnet_runs_at_an_input_size_other_than_the_declared_one() {
+    for file in ["hfnet-test-fp32.onnx", "hfnet-test-int8.onnx"] {
+        let path = test_model(file);
+        let (height, width) = declared_input_size(&path).unwrap().expect("test models declare their input size");
+        let (height, width) = (2 * height, 2 * width);
+        let mut model = Model::load(&path, &ModelConfig { height, width, threads: 1 }).unwrap();
+        let image = load_gray(&root().join("maps/fountain-P11/images/0000.jpg")).unwrap();
+        let mut resampler = Resampler::new(image.width, image.height, width, height);
+        model.with_input(|input| resampler.resample(&image.pixels, image.width, input)).unwrap().unwrap();
+        let layout = model.layout().clone();
+        assert_eq!((layout.height, layout.width), (height, width), "{file}");
+        let outputs = model.run().unwrap();
+        let (ki, _) = layout.keypoints.unwrap();
+        let (li, dim, stride) = layout.local.unwrap();
+        let (gi, global_dim) = layout.global.unwrap();
+        let cells = (height / 8) * (width / 8);
+        assert_eq!(stride, 8, "{file}");
+        assert_eq!(outputs.slice(ki).unwrap().len(), 65 * cells, "{file}");
+        let local = outputs.slice(li).unwrap();
+        assert_eq!(local.len(), dim * cells, "{file}");
+        let column_norm = |i: usize| (0..dim).map(|c| local[c * cells + i].powi(2)).sum::<f32>().sqrt();
+        assert!((column_norm(0) - 1.0).abs() < 1e-2 && (column_norm(cells - 1) - 1.0).abs() < 1e-2, "{file}");
+        let global = outputs.slice(gi).unwrap();
+        assert_eq!(global.len(), global_dim, "{file}");
+        let norm = global.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-3, "{file}: global norm {norm}");
+    }
 }

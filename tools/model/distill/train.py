@@ -1,0 +1,278 @@
+"""Multi-task distillation of the HF-Net student from cached teacher targets (HF-Net, Sec. 4).
+
+    L = exp(-w1) |g_s - g_t|^2 + exp(-w2) |d_s - d_t|^2 + 2 exp(-w3) CE(p_s, p_t) + w1 + w2 + w3
+
+g: global descriptors, d: dense local descriptors (mean over the stride-8 cells), p: the 65-way cell
+keypoint distributions; w1..w3 are learned (Kendall et al.'s homoscedastic uncertainty, with
+w = log sigma^2). The student sees photometrically augmented images, the targets come from the
+clean ones (distill/targets.py caches them).
+
+Checkpoints are written atomically every --checkpoint-every steps and a rerun resumes from the last
+one; --max-minutes stops cleanly (checkpoint first), so a long run can be done in pieces. Every
+checkpoint rewrites log.csv (train and validation losses, the three weights) and losses.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import sys
+import time
+from typing import Dict, List
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from distill.augment import photometric  # noqa: E402
+from distill.student import STUDENT, build_student  # noqa: E402
+from distill.targets import CACHE_ROOT  # noqa: E402
+
+LOSS_NAMES = ("global", "local", "keypoints")
+
+
+class TrainError(RuntimeError):
+    """Training cannot start or go on; the message names the input at fault."""
+
+
+class Targets:
+    """Every cached target of one split, in memory (about 0.55 MB per image)."""
+
+    def __init__(self, root: pathlib.Path, split: str) -> None:
+        index_path = root / "index.json"
+        if not index_path.is_file():
+            raise TrainError(f"{index_path} is missing: run python -m distill.targets first")
+        index = json.loads(index_path.read_text())
+        entries = [e for e in index["images"] if e["split"] == split]
+        if not entries:
+            raise TrainError(f"{index_path} lists no {split} images")
+        images, keypoints, local, global_ = [], [], [], []
+        for entry in entries:
+            path = root / entry["file"]
+            try:
+                with np.load(path) as data:
+                    images.append(data["image"])
+                    keypoints.append(data["keypoints"])
+                    local.append(data["local"])
+                    global_.append(data["global"])
+            except (OSError, KeyError, ValueError) as error:
+                raise TrainError(f"target {path} ({entry['image']}) is unreadable: {error}") from error
+        self.names = [e["image"] for e in entries]
+        self.images = torch.from_numpy(np.stack(images))
+        self.keypoints = torch.from_numpy(np.stack(keypoints))
+        self.local = torch.from_numpy(np.stack(local))
+        self.global_ = torch.from_numpy(np.stack(global_))
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def batch(self, indices: torch.Tensor) -> Dict[str, torch.Tensor]:
+        return {
+            "image": self.images[indices].float().div_(255.0).unsqueeze(1),
+            "keypoints": self.keypoints[indices].float(),
+            "local": self.local[indices].float(),
+            "global": self.global_[indices],
+        }
+
+
+def task_losses(outputs, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """The three per-task losses, each averaged over the batch (and over cells for local ones)."""
+    logits, local, global_ = outputs
+    global_loss = ((global_ - batch["global"]) ** 2).sum(dim=1).mean()
+    local_loss = ((local - batch["local"]) ** 2).sum(dim=1).mean()
+    keypoint_loss = -(batch["keypoints"] * F.log_softmax(logits, dim=1)).sum(dim=1).mean()
+    return {"global": global_loss, "local": local_loss, "keypoints": keypoint_loss}
+
+
+def kendall_total(losses: Dict[str, torch.Tensor], weights: torch.Tensor) -> torch.Tensor:
+    """HF-Net's equation: regression terms exp(-w) L + w, the classification term 2 exp(-w) L + w."""
+    w_global, w_local, w_keypoints = weights
+    return (
+        torch.exp(-w_global) * losses["global"]
+        + torch.exp(-w_local) * losses["local"]
+        + 2.0 * torch.exp(-w_keypoints) * losses["keypoints"]
+        + weights.sum()
+    )
+
+
+@torch.no_grad()
+def validate(model, data: Targets, batch_size: int) -> Dict[str, float]:
+    model.eval()
+    sums = {name: 0.0 for name in LOSS_NAMES}
+    for start in range(0, len(data), batch_size):
+        indices = torch.arange(start, min(start + batch_size, len(data)))
+        batch = data.batch(indices)
+        losses = task_losses(model(batch["image"]), batch)
+        for name in LOSS_NAMES:
+            sums[name] += losses[name].item() * len(indices)
+    model.train()
+    return {name: value / len(data) for name, value in sums.items()}
+
+
+def learning_rate(step: int, total: int, peak: float, warmup: int) -> float:
+    """Linear warm-up, then cosine decay to 1 % of the peak."""
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return peak * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+
+def save_atomic(obj, path: pathlib.Path) -> None:
+    temporary = path.with_name(path.name + ".tmp")
+    torch.save(obj, temporary)
+    os.replace(temporary, path)
+
+
+def write_log(rows: List[Dict[str, float]], run_dir: pathlib.Path) -> None:
+    if not rows:
+        return
+    fields = sorted({key for row in rows for key in row}, key=lambda k: (k != "step", k))
+    temporary = run_dir / "log.csv.tmp"
+    with temporary.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(temporary, run_dir / "log.csv")
+    plot_losses(rows, run_dir / "losses.png")
+
+
+def plot_losses(rows: List[Dict[str, float]], path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    train = [r for r in rows if "train_global" in r]
+    val = [r for r in rows if "val_global" in r]
+    figure, axes = plt.subplots(1, 4, figsize=(18, 4))
+    for axis, name in zip(axes, LOSS_NAMES):
+        steps = np.array([r["step"] for r in train])
+        values = np.array([r[f"train_{name}"] for r in train])
+        axis.plot(steps, values, alpha=0.3, color="C0", label="train (per step)")
+        if len(values) >= 25:
+            kernel = np.ones(25) / 25
+            axis.plot(steps[12:-12], np.convolve(values, kernel, mode="valid"), color="C0",
+                      label="train (25-step mean)")
+        if val:
+            axis.plot([r["step"] for r in val], [r[f"val_{name}"] for r in val], "o-", color="C3",
+                      label="validation")
+        axis.set_title(f"{name} loss")
+        axis.set_xlabel("step")
+        axis.set_yscale("log")
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=8)
+    for index, name in enumerate(LOSS_NAMES):
+        axes[3].plot([r["step"] for r in train], [r[f"w_{name}"] for r in train], label=f"w_{name}")
+    axes[3].set_title("Kendall weights w = log sigma^2")
+    axes[3].set_xlabel("step")
+    axes[3].grid(alpha=0.3)
+    axes[3].legend(fontsize=8)
+    figure.tight_layout()
+    temporary = path.with_name(path.stem + ".tmp.png")
+    figure.savefig(temporary, dpi=90)
+    plt.close(figure)
+    os.replace(temporary, path)
+
+
+def main(argv: List[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--targets", type=pathlib.Path, default=CACHE_ROOT / "targets-240x320")
+    parser.add_argument("--run", type=pathlib.Path, default=CACHE_ROOT / "run")
+    parser.add_argument("--steps", type=int, default=4000)
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--warmup", type=int, default=100)
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--checkpoint-every", type=int, default=100)
+    parser.add_argument("--validate-every", type=int, default=250)
+    parser.add_argument("--max-minutes", type=float, default=0.0, help="stop (resumably) after this long")
+    parser.add_argument("--no-imagenet", action="store_true", help="random encoder initialisation")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    started = time.time()
+
+    train = Targets(args.targets, "train")
+    val = Targets(args.targets, "validation")
+    print(f"{len(train)} training and {len(val)} validation images from {args.targets}", flush=True)
+
+    args.run.mkdir(parents=True, exist_ok=True)
+    checkpoint_path = args.run / "checkpoint.pt"
+    model = build_student(imagenet=not args.no_imagenet)
+    weights = torch.zeros(3, requires_grad=True)
+    optimizer = torch.optim.Adam([*model.parameters(), weights], lr=args.lr)
+    generator = torch.Generator().manual_seed(args.seed)
+    rows: List[Dict[str, float]] = []
+    step = 0
+    if checkpoint_path.is_file():
+        state = torch.load(checkpoint_path, map_location="cpu")
+        if state["config"] != dataclasses.asdict(STUDENT):
+            raise TrainError(f"{checkpoint_path} was trained with another student configuration")
+        model.load_state_dict(state["model"])
+        with torch.no_grad():
+            weights.copy_(state["weights"])
+        optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"])
+        rows = state["rows"]
+        step = state["step"]
+        print(f"resumed from {checkpoint_path} at step {step}", flush=True)
+    model.train()
+
+    def checkpoint() -> None:
+        save_atomic({"model": model.state_dict(), "weights": weights.detach().clone(),
+                     "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
+                     "rows": rows, "step": step, "config": dataclasses.asdict(STUDENT),
+                     "args": {k: str(v) for k, v in vars(args).items()}}, checkpoint_path)
+        write_log(rows, args.run)
+
+    window = time.time()
+    while step < args.steps:
+        if args.max_minutes and time.time() - started > 60.0 * args.max_minutes:
+            print(f"time limit reached at step {step}; rerun to resume", flush=True)
+            checkpoint()
+            return 0
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(step, args.steps, args.lr, args.warmup)
+        indices = torch.randint(len(train), (args.batch_size,), generator=generator)
+        batch = train.batch(indices)
+        batch["image"] = photometric(batch["image"], generator)
+        losses = task_losses(model(batch["image"]), batch)
+        total = kendall_total(losses, weights)
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        step += 1
+        row = {"step": step, "lr": optimizer.param_groups[0]["lr"], "total": total.item(),
+               "seconds": time.time() - window}
+        window = time.time()
+        for index, name in enumerate(LOSS_NAMES):
+            row[f"train_{name}"] = losses[name].item()
+            row[f"w_{name}"] = weights[index].item()
+        if step % args.validate_every == 0 or step == args.steps:
+            row.update({f"val_{k}": v for k, v in validate(model, val, args.batch_size).items()})
+            print(f"step {step}: validation " + ", ".join(
+                f"{k} {row[f'val_{k}']:.4f}" for k in LOSS_NAMES), flush=True)
+        rows.append(row)
+        if step % 20 == 0:
+            recent = rows[-20:]
+            print(f"step {step}/{args.steps} {np.median([r['seconds'] for r in recent]):.2f} s/step "
+                  + " ".join(f"{k} {np.mean([r[f'train_{k}'] for r in recent]):.4f}" for k in LOSS_NAMES)
+                  + " w " + " ".join(f"{weights[i].item():+.2f}" for i in range(3)), flush=True)
+        if step % args.checkpoint_every == 0 or step == args.steps:
+            checkpoint()
+    print(f"trained {step} steps; checkpoint {checkpoint_path}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except TrainError as error:
+        print(f"distill.train: error: {error}", file=sys.stderr)
+        sys.exit(1)

@@ -43,7 +43,19 @@ fn reading_a_few_images_of_a_large_map_keeps_resident_memory_small() {
         "map is only {file_len} bytes"
     );
 
-    let output = Command::new(std::env::current_exe().unwrap())
+    // Under an emulator (tools/test-aarch64.sh sets HFLOC_TEST_RUNNER to the qemu command) the
+    // child must go through it too: without binfmt_misc the kernel cannot exec a foreign binary.
+    let runner = std::env::var("HFLOC_TEST_RUNNER").unwrap_or_default();
+    let mut runner = runner.split_whitespace();
+    let mut command = match runner.next() {
+        Some(program) => {
+            let mut command = Command::new(program);
+            command.args(runner).arg(std::env::current_exe().unwrap());
+            command
+        }
+        None => Command::new(std::env::current_exe().unwrap()),
+    };
+    let output = command
         .args([
             "rss_probe_child",
             "--exact",

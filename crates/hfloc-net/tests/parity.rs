@@ -141,13 +141,14 @@ fn int8_model_agrees_with_onnxruntime_within_quantisation_tolerance() {
 }
 
 /// An exporter declares one input size, but one file serves every board: the same test model
-/// runs at twice its declared size with outputs shaped for that size and unit descriptors.
+/// runs at half its declared size (cheap enough for CI under qemu) with outputs shaped for that
+/// size and unit descriptors.
 #[test]
 fn hfnet_runs_at_an_input_size_other_than_the_declared_one() {
     for file in ["hfnet-test-fp32.onnx", "hfnet-test-int8.onnx"] {
         let path = test_model(file);
         let (height, width) = declared_input_size(&path).unwrap().expect("test models declare their input size");
-        let (height, width) = (2 * height, 2 * width);
+        let (height, width) = (height / 2, width / 2);
         let mut model = Model::load(&path, &ModelConfig { height, width, threads: 1 }).unwrap();
         let image = load_gray(&root().join("maps/fountain-P11/images/0000.jpg")).unwrap();
         let mut resampler = Resampler::new(image.width, image.height, width, height);

@@ -10,13 +10,30 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Instant;
 
-use hfloc_net::{DetectorConfig, FeatureExtractor, Features, ModelConfig, ModelSet, load_gray};
+use hfloc_net::{
+    DetectorConfig, FeatureExtractor, Features, ModelConfig, ModelSet, NetError, declared_input_size, load_gray,
+};
 use indicatif::ProgressBar;
 use rayon::prelude::*;
 use xxhash_rust::xxh3::Xxh3Default;
 
 use crate::error::BuildError;
 use crate::input::ReferenceImage;
+
+/// `width`/`height` (`--width/--height`) if given, else the size the ONNX file declares, else
+/// `fallback`; (width, height). Shared by `hfmap build` and `hfmap eval`.
+pub fn input_size(
+    model: &Path,
+    width: Option<usize>,
+    height: Option<usize>,
+    fallback: (usize, usize),
+) -> Result<(usize, usize), NetError> {
+    if let (Some(w), Some(h)) = (width, height) {
+        return Ok((w, h));
+    }
+    let (w, h) = declared_input_size(model)?.map(|(h, w)| (w, h)).unwrap_or(fallback);
+    Ok((width.unwrap_or(w), height.unwrap_or(h)))
+}
 
 /// Features of one reference image.
 #[derive(Debug, Clone, Default, PartialEq)]

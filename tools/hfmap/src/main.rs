@@ -1,15 +1,15 @@
 //! `hfmap`: the host binary. `build` compiles a map from posed reference images, `info` prints
 //! a map's statistics.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use hfloc_map::map::DescriptorEncoding;
 use hfloc_map::{Map, OpenOptions};
-use hfloc_net::{DetectorConfig, declared_input_size};
+use hfloc_net::DetectorConfig;
 use hfmap::assemble::MAX_PCA_DIM;
-use hfmap::extract::ExtractorSpec;
+use hfmap::extract::{ExtractorSpec, input_size};
 use hfmap::info::render_info;
 use hfmap::input::SceneSource;
 use hfmap::pairs::PairParams;
@@ -155,22 +155,6 @@ fn main() -> Result<()> {
         Command::Info(args) => info(&args),
         Command::Eval(args) => hfmap::eval::cli::run(&args),
     }
-}
-
-/// `--width/--height` if given, else the size the ONNX file declares, else `fallback`.
-fn input_size(
-    model: &Path,
-    width: Option<usize>,
-    height: Option<usize>,
-    fallback: (usize, usize),
-) -> Result<(usize, usize)> {
-    if let (Some(w), Some(h)) = (width, height) {
-        return Ok((w, h));
-    }
-    let declared = declared_input_size(model)
-        .with_context(|| format!("reading the input size of {}", model.display()))?;
-    let (w, h) = declared.map(|(h, w)| (w, h)).unwrap_or(fallback);
-    Ok((width.unwrap_or(w), height.unwrap_or(h)))
 }
 
 fn build(args: &BuildArgs) -> Result<()> {

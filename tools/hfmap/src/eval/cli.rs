@@ -1,16 +1,16 @@
 //! The `hfmap eval` subcommand's arguments, kept here so `main.rs` only dispatches.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use hfloc_core::ransac::PnpRansacConfig;
-use hfloc_net::{DetectorConfig, declared_input_size};
+use hfloc_net::DetectorConfig;
 use hfloc_runtime::localizer::LocalizerConfig;
 
 use super::night::NightParams;
 use super::{Condition, EvalConfig, find_scenes, run_eval};
-use crate::extract::ExtractorSpec;
+use crate::extract::{ExtractorSpec, input_size};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ConditionArg {
@@ -81,22 +81,6 @@ pub struct EvalArgs {
     /// Report folder.
     #[arg(long)]
     pub out: PathBuf,
-}
-
-/// `--width/--height` if given, else the size the ONNX file declares, else `fallback`.
-fn input_size(
-    model: &Path,
-    width: Option<usize>,
-    height: Option<usize>,
-    fallback: (usize, usize),
-) -> Result<(usize, usize)> {
-    if let (Some(w), Some(h)) = (width, height) {
-        return Ok((w, h));
-    }
-    let declared = declared_input_size(model)
-        .with_context(|| format!("reading the input size of {}", model.display()))?;
-    let (w, h) = declared.map(|(h, w)| (w, h)).unwrap_or(fallback);
-    Ok((width.unwrap_or(w), height.unwrap_or(h)))
 }
 
 /// Runs `hfmap eval` and logs where the outputs are.

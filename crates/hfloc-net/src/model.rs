@@ -55,8 +55,33 @@ impl ModelOutputs {
     }
 }
 
+/// The tract kernels this crate keeps out of tract's pool, as a `TRACT_CPU_ISA` edit.
+///
+/// tract 0.23.10's AMX int8 kernel (`avx512amx_mmm_i32_8x8`) loads a full 64-deep K step of its
+/// B panel even where the panel is packed to a shorter K: Electric Fence stops it on that
+/// over-read in `parity.rs`, and in CI it crashed the test process with SIGSEGV whenever the
+/// read crossed into an unmapped page. Without it tract picks its AVX-512 VNNI kernel.
+#[cfg(target_arch = "x86_64")]
+pub const EXCLUDED_TRACT_KERNELS: &str = "-amx-int8";
+
+/// Installs [`EXCLUDED_TRACT_KERNELS`] once, before tract probes the CPU (it memoises the probe on
+/// first use, so this runs at the top of every entry point here). A `TRACT_CPU_ISA` set in the
+/// environment still wins, for a deployer who wants to measure the excluded kernels.
+fn exclude_faulty_kernels() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            if let Err(e) = tract_data::knobs::set_config_global("TRACT_CPU_ISA", EXCLUDED_TRACT_KERNELS) {
+                log::warn!("could not keep tract's faulty kernels out: {e:#}");
+            }
+        });
+    }
+}
+
 /// The fixed `[1, 1, H, W]` input size an ONNX file declares, if it declares one.
 pub fn declared_input_size(path: &Path) -> Result<Option<(usize, usize)>, NetError> {
+    exclude_faulty_kernels();
     let load_err = |e: TractError| NetError::Load { path: path.to_path_buf(), message: format!("{e:#}") };
     let model = tract_onnx::onnx().model_for_path(path).map_err(load_err)?;
     let fact = model.input_fact(0).map_err(load_err)?;
@@ -70,6 +95,7 @@ pub fn declared_input_size(path: &Path) -> Result<Option<(usize, usize)>, NetErr
 impl Model {
     /// Loads `path`, fixes the input to `[1, 1, height, width]`, optimises and checks the contract.
     pub fn load(path: &Path, config: &ModelConfig) -> Result<Self, NetError> {
+        exclude_faulty_kernels();
         if config.height % 8 != 0 || config.width % 8 != 0 || config.height == 0 || config.width == 0 {
             return Err(NetError::Config(format!(
                 "model input {}x{} must be non-zero multiples of 8",

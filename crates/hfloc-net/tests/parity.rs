@@ -172,3 +172,18 @@ fn hfnet_runs_at_an_input_size_other_than_the_declared_one() {
         assert!((norm - 1.0).abs() < 1e-3, "{file}: global norm {norm}");
     }
 }
+
+/// tract's AMX int8 kernel over-reads its packed panels (see `EXCLUDED_TRACT_KERNELS`), so once
+/// the runtime has loaded a model, tract's kernel pool must not offer it on any x86 machine.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn loading_a_model_keeps_tracts_amx_int8_kernel_out_of_the_pool() {
+    use tract_linalg::isa::{Isa, native};
+    let path = test_model("hfnet-test-int8.onnx");
+    Model::load(&path, &ModelConfig { height: 64, width: 64, threads: 1 }).unwrap();
+    if std::env::var_os("TRACT_CPU_ISA").is_some() {
+        return; // a deployer's own edit takes precedence, by design
+    }
+    assert_eq!(tract_linalg::knobs::TRACT_CPU_ISA.get().as_deref(), Some(hfloc_net::EXCLUDED_TRACT_KERNELS));
+    assert!(!native().has(Isa::X86_64AmxInt8), "tract still offers amx-int8: {:?}", native());
+}

@@ -12,7 +12,11 @@ use hfloc_map::map::{DescriptorEncoding, MapData};
 use hfloc_map::synthetic::{SyntheticSpec, synthetic_map};
 
 fn map() -> MapData {
-    let (n_images, obs_per_image) = if support::measuring() { (4_000u32, 500u32) } else { (200, 500) };
+    let (n_images, obs_per_image) = if support::measuring() {
+        (4_000u32, 500u32)
+    } else {
+        (200, 500)
+    };
     synthetic_map(&SyntheticSpec {
         n_images,
         obs_per_image,
@@ -27,7 +31,14 @@ fn map() -> MapData {
 }
 
 fn priors(images: &[u32]) -> Vec<Prior> {
-    images.iter().enumerate().map(|(rank, &image)| Prior { image, score: 1.0 - rank as f32 * 0.01 }).collect()
+    images
+        .iter()
+        .enumerate()
+        .map(|(rank, &image)| Prior {
+            image,
+            score: 1.0 - rank as f32 * 0.01,
+        })
+        .collect()
 }
 
 fn cluster(c: &mut Criterion) {
@@ -38,7 +49,10 @@ fn cluster(c: &mut Criterion) {
         &data.obs_point[image.obs_start as usize..image.obs_end as usize]
     };
     let point_images = |p: u32| {
-        let (a, b) = (data.point_image_offsets[p as usize], data.point_image_offsets[p as usize + 1]);
+        let (a, b) = (
+            data.point_image_offsets[p as usize],
+            data.point_image_offsets[p as usize + 1],
+        );
         &data.point_image_indices[a as usize..b as usize]
     };
     let at = |fraction: f64| ((f64::from(n_images) * fraction) as u32).min(n_images - 10);
@@ -49,7 +63,10 @@ fn cluster(c: &mut Criterion) {
     let mut clusterer = CovisClusterer::new(data.images.len(), data.points_xyz.len());
     let mut places: heapless::Vec<Place, MAX_PRIORS> = heapless::Vec::new();
     let mut group = c.benchmark_group("covis");
-    for (name, priors) in [("cluster_10_priors_3_places", &clustered), ("cluster_10_priors_scattered", &scattered)] {
+    for (name, priors) in [
+        ("cluster_10_priors_3_places", &clustered),
+        ("cluster_10_priors_scattered", &scattered),
+    ] {
         match clusterer.cluster(priors, image_points, point_images, &mut places) {
             Ok(_) if support::measuring() => eprintln!("covis/{name}: {} places", places.len()),
             Ok(_) => {}
@@ -62,7 +79,9 @@ fn cluster(c: &mut Criterion) {
             b.iter(|| clusterer.cluster(priors, image_points, point_images, &mut places));
         });
     }
-    if clusterer.cluster(&clustered, image_points, point_images, &mut places).is_ok()
+    if clusterer
+        .cluster(&clustered, image_points, point_images, &mut places)
+        .is_ok()
         && let Some(largest) = places.iter().max_by_key(|p| p.frames.len()).cloned()
     {
         let mut points = vec![0u32; largest.frames.len() * 500];

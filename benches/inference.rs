@@ -7,9 +7,13 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use criterion::{BenchmarkGroup, Criterion, SamplingMode, criterion_group, criterion_main, measurement::WallTime};
+use criterion::{
+    BenchmarkGroup, Criterion, SamplingMode, criterion_group, criterion_main, measurement::WallTime,
+};
 use hfloc_benches as support;
-use hfloc_net::{DetectorConfig, FeatureExtractor, Model, ModelConfig, ModelSet, declared_input_size};
+use hfloc_net::{
+    DetectorConfig, FeatureExtractor, Model, ModelConfig, ModelSet, declared_input_size,
+};
 
 /// One model to time.
 struct Case {
@@ -25,16 +29,71 @@ struct Case {
 }
 
 const CASES: &[Case] = &[
-    Case { id: "hfnet-test-fp32/320x240", path: "build/models/test/hfnet-test-fp32.onnx", width: 320, height: 240, slow: false, smoke: true, large_only: false },
-    Case { id: "hfnet-test-int8/320x240", path: "build/models/test/hfnet-test-int8.onnx", width: 320, height: 240, slow: false, smoke: true, large_only: false },
-    Case { id: "hfnet-test-fp32/640x480", path: "build/models/test-480x640/hfnet-test-fp32.onnx", width: 640, height: 480, slow: true, smoke: false, large_only: false },
-    Case { id: "hfnet-test-int8/640x480", path: "build/models/test-480x640/hfnet-test-int8.onnx", width: 640, height: 480, slow: true, smoke: false, large_only: false },
-    Case { id: "disk/320x240", path: "build/models/teachers/disk-240x320.onnx", width: 320, height: 240, slow: true, smoke: false, large_only: false },
-    Case { id: "disk/640x480", path: "build/models/teachers/disk-480x640.onnx", width: 640, height: 480, slow: true, smoke: false, large_only: true },
+    Case {
+        id: "hfnet-test-fp32/320x240",
+        path: "build/models/test/hfnet-test-fp32.onnx",
+        width: 320,
+        height: 240,
+        slow: false,
+        smoke: true,
+        large_only: false,
+    },
+    Case {
+        id: "hfnet-test-int8/320x240",
+        path: "build/models/test/hfnet-test-int8.onnx",
+        width: 320,
+        height: 240,
+        slow: false,
+        smoke: true,
+        large_only: false,
+    },
+    Case {
+        id: "hfnet-test-fp32/640x480",
+        path: "build/models/test-480x640/hfnet-test-fp32.onnx",
+        width: 640,
+        height: 480,
+        slow: true,
+        smoke: false,
+        large_only: false,
+    },
+    Case {
+        id: "hfnet-test-int8/640x480",
+        path: "build/models/test-480x640/hfnet-test-int8.onnx",
+        width: 640,
+        height: 480,
+        slow: true,
+        smoke: false,
+        large_only: false,
+    },
+    Case {
+        id: "disk/320x240",
+        path: "build/models/teachers/disk-240x320.onnx",
+        width: 320,
+        height: 240,
+        slow: true,
+        smoke: false,
+        large_only: false,
+    },
+    Case {
+        id: "disk/640x480",
+        path: "build/models/teachers/disk-480x640.onnx",
+        width: 640,
+        height: 480,
+        slow: true,
+        smoke: false,
+        large_only: true,
+    },
 ];
 
 fn load(path: &Path, width: usize, height: usize) -> Result<Model, support::FixtureError> {
-    let mut model = Model::load(path, &ModelConfig { height, width, threads: 1 })?;
+    let mut model = Model::load(
+        path,
+        &ModelConfig {
+            height,
+            width,
+            threads: 1,
+        },
+    )?;
     // A mid-gray frame: inference time does not depend on the pixel values.
     model.with_input(|input| input.fill(0.5))?;
     // One run first, so tract's lazily built caches are not in the measurement.
@@ -42,7 +101,13 @@ fn load(path: &Path, width: usize, height: usize) -> Result<Model, support::Fixt
     Ok(model)
 }
 
-fn bench_model(group: &mut BenchmarkGroup<'_, WallTime>, id: &str, path: &Path, width: usize, height: usize) {
+fn bench_model(
+    group: &mut BenchmarkGroup<'_, WallTime>,
+    id: &str,
+    path: &Path,
+    width: usize,
+    height: usize,
+) {
     match load(path, width, height) {
         Ok(mut model) => {
             group.bench_function(id, |b| b.iter(|| model.run()));
@@ -53,12 +118,16 @@ fn bench_model(group: &mut BenchmarkGroup<'_, WallTime>, id: &str, path: &Path, 
 
 fn global_teachers() -> Vec<PathBuf> {
     let dir = support::root().join("build/models/teachers");
-    let Ok(entries) = std::fs::read_dir(&dir) else { return Vec::new() };
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Vec::new();
+    };
     let mut found: Vec<PathBuf> = entries
         .filter_map(Result::ok)
         .map(|e| e.path())
         .filter(|p| {
-            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("global-") && n.ends_with(".onnx"))
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("global-") && n.ends_with(".onnx"))
         })
         .collect();
     found.sort();
@@ -82,10 +151,14 @@ fn inference(c: &mut Criterion) {
         return;
     }
     let mut slow = c.benchmark_group("inference_slow");
-    slow.sampling_mode(SamplingMode::Flat).measurement_time(Duration::from_secs(10));
+    slow.sampling_mode(SamplingMode::Flat)
+        .measurement_time(Duration::from_secs(10));
     for case in CASES.iter().filter(|c| c.slow) {
         if case.large_only && !support::large() {
-            support::skip(&format!("inference_slow/{}", case.id), "set HFLOC_BENCH_LARGE=1 (about 5 s a run)");
+            support::skip(
+                &format!("inference_slow/{}", case.id),
+                "set HFLOC_BENCH_LARGE=1 (about 5 s a run)",
+            );
             continue;
         }
         match support::existing(case.path) {
@@ -95,10 +168,17 @@ fn inference(c: &mut Criterion) {
     }
     let globals = global_teachers();
     if globals.is_empty() {
-        support::skip("inference_slow/global-*", "no build/models/teachers/global-*.onnx");
+        support::skip(
+            "inference_slow/global-*",
+            "no build/models/teachers/global-*.onnx",
+        );
     }
     for global in globals {
-        let name = global.file_stem().and_then(|n| n.to_str()).unwrap_or("global").to_owned();
+        let name = global
+            .file_stem()
+            .and_then(|n| n.to_str())
+            .unwrap_or("global")
+            .to_owned();
         let (height, width) = match declared_input_size(&global) {
             Ok(Some(size)) => size,
             Ok(None) => (240, 320),
@@ -107,7 +187,13 @@ fn inference(c: &mut Criterion) {
                 continue;
             }
         };
-        bench_model(&mut slow, &format!("{name}/{width}x{height}"), &global, width, height);
+        bench_model(
+            &mut slow,
+            &format!("{name}/{width}x{height}"),
+            &global,
+            width,
+            height,
+        );
         if (width, height) != (320, 240) {
             // The two-network configuration runs both at the local model's size when it can.
             bench_model(&mut slow, &format!("{name}/320x240"), &global, 320, 240);
@@ -122,14 +208,25 @@ fn inference(c: &mut Criterion) {
 fn two_network(group: &mut BenchmarkGroup<'_, WallTime>, global: &Path, name: &str) {
     let setup = || -> Result<_, support::FixtureError> {
         let local = support::existing("build/models/teachers/disk-240x320.onnx")?;
-        let local_config = ModelConfig { height: 240, width: 320, threads: 1 };
+        let local_config = ModelConfig {
+            height: 240,
+            width: 320,
+            threads: 1,
+        };
         let small = ModelSet::load(&local, &local_config, Some((global, &local_config)));
         let (models, global_size) = match small {
             Ok(models) => (models, (320, 240)),
             Err(_) => {
                 let (gh, gw) = declared_input_size(global)?.unwrap_or((480, 640));
-                let config = ModelConfig { height: gh, width: gw, threads: 1 };
-                (ModelSet::load(&local, &local_config, Some((global, &config)))?, (gw, gh))
+                let config = ModelConfig {
+                    height: gh,
+                    width: gw,
+                    threads: 1,
+                };
+                (
+                    ModelSet::load(&local, &local_config, Some((global, &config)))?,
+                    (gw, gh),
+                )
             }
         };
         let extractor = FeatureExtractor::new(models, DetectorConfig::default())?;
@@ -141,7 +238,15 @@ fn two_network(group: &mut BenchmarkGroup<'_, WallTime>, global: &Path, name: &s
             let id = format!("extract_disk_320x240+{name}_{gw}x{gh}");
             let mut features = extractor.new_features();
             let image = &query.image;
-            let mut run = || extractor.extract(&image.pixels, image.width, image.height, image.width, &mut features);
+            let mut run = || {
+                extractor.extract(
+                    &image.pixels,
+                    image.width,
+                    image.height,
+                    image.width,
+                    &mut features,
+                )
+            };
             if let Err(e) = run() {
                 return support::skip(&id, e);
             }

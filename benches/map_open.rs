@@ -16,7 +16,10 @@ use std::fs::File;
 use std::path::Path;
 use std::time::Duration;
 
-use criterion::{BenchmarkGroup, BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main, measurement::WallTime};
+use criterion::{
+    BenchmarkGroup, BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group,
+    criterion_main, measurement::WallTime,
+};
 use hfloc_benches as support;
 use hfloc_map::map::{DescriptorEncoding, Map, MapView, OpenOptions, write_map};
 use hfloc_map::synthetic::{SyntheticSpec, synthetic_map};
@@ -36,11 +39,18 @@ struct AlignedCopy {
 
 impl AlignedCopy {
     fn read(path: &Path) -> Result<Self, support::FixtureError> {
-        let bytes = std::fs::read(path).map_err(|source| support::FixtureError::Io { path: path.to_path_buf(), source })?;
+        let bytes = std::fs::read(path).map_err(|source| support::FixtureError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         let mut buffer = vec![0u8; bytes.len() + PAYLOAD_ALIGN];
         let offset = buffer.as_ptr().align_offset(PAYLOAD_ALIGN);
         buffer[offset..offset + bytes.len()].copy_from_slice(&bytes);
-        Ok(Self { buffer, offset, len: bytes.len() })
+        Ok(Self {
+            buffer,
+            offset,
+            len: bytes.len(),
+        })
     }
 
     fn bytes(&self) -> &[u8] {
@@ -50,7 +60,11 @@ impl AlignedCopy {
 
 /// A spec whose file is about `bytes` long.
 fn spec_of_size(bytes: u64) -> SyntheticSpec {
-    let (global, reduced) = if bytes >= 64 << 20 { (4096u32, 1024u32) } else { (1024, 64) };
+    let (global, reduced) = if bytes >= 64 << 20 {
+        (4096u32, 1024u32)
+    } else {
+        (1024, 64)
+    };
     let pca_bytes = u64::from(global) * u64::from(reduced) * 4;
     SyntheticSpec {
         global_desc_dim: global,
@@ -67,28 +81,57 @@ fn mmap_only(path: &Path) -> std::io::Result<usize> {
     Ok(mapping.len())
 }
 
-fn bench_size(group: &mut BenchmarkGroup<'_, WallTime>, dir: &Path, mb: u64) -> Result<(), support::FixtureError> {
+fn bench_size(
+    group: &mut BenchmarkGroup<'_, WallTime>,
+    dir: &Path,
+    mb: u64,
+) -> Result<(), support::FixtureError> {
     let path = dir.join(format!("synthetic-{mb}MB.hfmap"));
     write_map(&path, &synthetic_map(&spec_of_size(mb << 20)))?;
-    let len = std::fs::metadata(&path).map_err(|source| support::FixtureError::Io { path: path.clone(), source })?.len();
+    let len = std::fs::metadata(&path)
+        .map_err(|source| support::FixtureError::Io {
+            path: path.clone(),
+            source,
+        })?
+        .len();
     let copy = AlignedCopy::read(&path)?;
     let label = format!("{mb}MB");
     if support::measuring() {
-        eprintln!("map_open/{label}: file of {:.1} MiB", len as f64 / 1048576.0);
+        eprintln!(
+            "map_open/{label}: file of {:.1} MiB",
+            len as f64 / 1048576.0
+        );
     }
-    let quick = OpenOptions { verify_checksum: false };
-    let full = OpenOptions { verify_checksum: true };
+    let quick = OpenOptions {
+        verify_checksum: false,
+    };
+    let full = OpenOptions {
+        verify_checksum: true,
+    };
     // Fail here, not inside the timing loop.
     MapView::from_bytes(copy.bytes(), full)?;
     Map::open_with(&path, full)?;
-    mmap_only(&path).map_err(|source| support::FixtureError::Io { path: path.clone(), source })?;
+    mmap_only(&path).map_err(|source| support::FixtureError::Io {
+        path: path.clone(),
+        source,
+    })?;
 
     group.throughput(Throughput::Bytes(len));
-    group.bench_function(BenchmarkId::new("mmap", &label), |b| b.iter(|| mmap_only(&path)));
-    group.bench_function(BenchmarkId::new("validate", &label), |b| b.iter(|| MapView::from_bytes(copy.bytes(), quick).is_ok()));
-    group.bench_function(BenchmarkId::new("validate_checksum", &label), |b| b.iter(|| MapView::from_bytes(copy.bytes(), full).is_ok()));
-    group.bench_function(BenchmarkId::new("open", &label), |b| b.iter(|| Map::open_with(&path, quick)));
-    group.bench_function(BenchmarkId::new("open_checksum", &label), |b| b.iter(|| Map::open_with(&path, full)));
+    group.bench_function(BenchmarkId::new("mmap", &label), |b| {
+        b.iter(|| mmap_only(&path))
+    });
+    group.bench_function(BenchmarkId::new("validate", &label), |b| {
+        b.iter(|| MapView::from_bytes(copy.bytes(), quick).is_ok())
+    });
+    group.bench_function(BenchmarkId::new("validate_checksum", &label), |b| {
+        b.iter(|| MapView::from_bytes(copy.bytes(), full).is_ok())
+    });
+    group.bench_function(BenchmarkId::new("open", &label), |b| {
+        b.iter(|| Map::open_with(&path, quick))
+    });
+    group.bench_function(BenchmarkId::new("open_checksum", &label), |b| {
+        b.iter(|| Map::open_with(&path, full))
+    });
     Ok(())
 }
 
@@ -106,7 +149,9 @@ fn map_open(c: &mut Criterion) {
     let mut group = c.benchmark_group("map_open");
     for mb in sizes {
         if mb >= 256 {
-            group.sampling_mode(SamplingMode::Flat).measurement_time(Duration::from_secs(5));
+            group
+                .sampling_mode(SamplingMode::Flat)
+                .measurement_time(Duration::from_secs(5));
         }
         if let Err(e) = bench_size(&mut group, dir.path(), mb) {
             support::skip(&format!("map_open/{mb}MB"), e);

@@ -9,7 +9,9 @@
 
 use std::time::Duration;
 
-use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main};
+use criterion::{
+    BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main,
+};
 use hfloc_benches as support;
 use hfloc_core::matching::{DEFAULT_TILE_ROWS, DbDescriptors, LandmarkMatcher, MatchBuffer};
 
@@ -30,7 +32,10 @@ fn matching(c: &mut Criterion) {
     if support::measuring() && support::large() {
         sizes.extend_from_slice(LARGE_ROWS);
     } else if support::measuring() {
-        support::skip("matching/100000", "set HFLOC_BENCH_LARGE=1 (tens of seconds a call)");
+        support::skip(
+            "matching/100000",
+            "set HFLOC_BENCH_LARGE=1 (tens of seconds a call)",
+        );
     }
     for rows in sizes {
         let obs = support::observations(rows, DIM, 4, QUERIES, 31 + rows as u64);
@@ -38,15 +43,30 @@ fn matching(c: &mut Criterion) {
         let (i8_data, scale) = support::quantise_i8(&obs.db);
         if rows >= 10_000 {
             // Seconds per call here: fixed iteration counts, a longer budget.
-            group.sampling_mode(SamplingMode::Flat).measurement_time(Duration::from_secs(10));
+            group
+                .sampling_mode(SamplingMode::Flat)
+                .measurement_time(Duration::from_secs(10));
         }
         group.throughput(Throughput::Elements((rows * QUERIES) as u64));
-        let encodings = [("f16", DbDescriptors::F16(&f16)), ("i8", DbDescriptors::I8 { data: &i8_data, scale })];
+        let encodings = [
+            ("f16", DbDescriptors::F16(&f16)),
+            (
+                "i8",
+                DbDescriptors::I8 {
+                    data: &i8_data,
+                    scale,
+                },
+            ),
+        ];
         for (name, db) in encodings {
             matches.clear();
-            match matcher.match_landmark_aware(&obs.queries, db, &obs.db_point, RATIO, &mut matches) {
+            match matcher.match_landmark_aware(&obs.queries, db, &obs.db_point, RATIO, &mut matches)
+            {
                 Ok(stats) if support::measuring() => {
-                    eprintln!("matching/{name}/{rows}: {} of {} queries matched", stats.matched, stats.queries);
+                    eprintln!(
+                        "matching/{name}/{rows}: {} of {} queries matched",
+                        stats.matched, stats.queries
+                    );
                 }
                 Ok(_) => {}
                 Err(e) => {
@@ -54,12 +74,22 @@ fn matching(c: &mut Criterion) {
                     continue;
                 }
             }
-            group.bench_with_input(BenchmarkId::new(format!("{QUERIES}x{DIM}_{name}"), rows), &rows, |b, _| {
-                b.iter(|| {
-                    matches.clear();
-                    matcher.match_landmark_aware(&obs.queries, db, &obs.db_point, RATIO, &mut matches)
-                });
-            });
+            group.bench_with_input(
+                BenchmarkId::new(format!("{QUERIES}x{DIM}_{name}"), rows),
+                &rows,
+                |b, _| {
+                    b.iter(|| {
+                        matches.clear();
+                        matcher.match_landmark_aware(
+                            &obs.queries,
+                            db,
+                            &obs.db_point,
+                            RATIO,
+                            &mut matches,
+                        )
+                    });
+                },
+            );
         }
     }
     group.finish();

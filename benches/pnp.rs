@@ -31,7 +31,9 @@ fn p3p(c: &mut Criterion) {
             let idx = [3 * k, 3 * k + 1, 3 * k + 2];
             let bearing = |i: usize| {
                 let [x, y] = scene.keypoints[i];
-                scene.camera.pixel_to_bearing(&nalgebra::Point2::new(f64::from(x), f64::from(y)))
+                scene
+                    .camera
+                    .pixel_to_bearing(&nalgebra::Point2::new(f64::from(x), f64::from(y)))
             };
             (idx.map(bearing), idx.map(|i| to_vector(&scene.points[i])))
         })
@@ -52,13 +54,20 @@ fn p3p(c: &mut Criterion) {
 
 fn ransac(c: &mut Criterion) {
     let mut group = c.benchmark_group("pnp");
-    let variants = [("ransac", 0.3, true), ("ransac", 0.7, true), ("ransac_no_sprt", 0.7, false)];
+    let variants = [
+        ("ransac", 0.3, true),
+        ("ransac", 0.7, true),
+        ("ransac_no_sprt", 0.7, false),
+    ];
     for (name, outliers, sprt) in variants {
         let scene = match support::pnp_scene(CORRESPONDENCES, outliers, 42) {
             Ok(s) => s,
             Err(e) => return support::skip("pnp/ransac", e),
         };
-        let config = PnpRansacConfig { early_rejection: sprt, ..PnpRansacConfig::default() };
+        let config = PnpRansacConfig {
+            early_rejection: sprt,
+            ..PnpRansacConfig::default()
+        };
         let mut solver = match PnpRansac::new(CORRESPONDENCES, config) {
             Ok(s) => s,
             Err(e) => return support::skip("pnp/ransac", e),
@@ -79,8 +88,13 @@ fn ransac(c: &mut Criterion) {
                 continue;
             }
         }
-        let id = BenchmarkId::new(format!("{name}_{CORRESPONDENCES}"), format!("{:.0}pct_outliers", outliers * 100.0));
-        group.bench_function(id, |b| b.iter(|| solver.estimate(&scene.camera, &scene.keypoints, &scene.points)));
+        let id = BenchmarkId::new(
+            format!("{name}_{CORRESPONDENCES}"),
+            format!("{:.0}pct_outliers", outliers * 100.0),
+        );
+        group.bench_function(id, |b| {
+            b.iter(|| solver.estimate(&scene.camera, &scene.keypoints, &scene.points))
+        });
     }
     group.finish();
 }
@@ -90,12 +104,24 @@ fn refine(c: &mut Criterion) {
         Ok(s) => s,
         Err(e) => return support::skip("pnp/refine", e),
     };
-    let nudge = Pose::new(UnitQuaternion::from_euler_angles(0.0, 1f64.to_radians(), 0.0), Vector3::new(0.1, 0.0, 0.0));
+    let nudge = Pose::new(
+        UnitQuaternion::from_euler_angles(0.0, 1f64.to_radians(), 0.0),
+        Vector3::new(0.1, 0.0, 0.0),
+    );
     let initial = nudge * scene.truth;
     let config = RefineConfig::default();
     let mut group = c.benchmark_group("pnp");
     group.bench_function(format!("refine_{CORRESPONDENCES}_inliers"), |b| {
-        b.iter(|| refine_pose(&scene.camera, &initial, &scene.keypoints, &scene.points, &scene.inlier, &config));
+        b.iter(|| {
+            refine_pose(
+                &scene.camera,
+                &initial,
+                &scene.keypoints,
+                &scene.points,
+                &scene.inlier,
+                &config,
+            )
+        });
     });
     group.finish();
 }

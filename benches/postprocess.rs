@@ -19,7 +19,9 @@ const DIM: usize = 128;
 fn cell_logits(width: usize, height: usize, rng: &mut Rng) -> Vec<f32> {
     let (ch, cw) = (height / 8, width / 8);
     let plane = ch * cw;
-    let mut raw: Vec<f32> = (0..65 * plane).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+    let mut raw: Vec<f32> = (0..65 * plane)
+        .map(|_| rng.uniform(-1.0, 1.0) as f32)
+        .collect();
     for cell in 0..plane {
         raw[64 * plane + cell] = 4.0;
         if rng.below(3) == 0 {
@@ -31,7 +33,9 @@ fn cell_logits(width: usize, height: usize, rng: &mut Rng) -> Vec<f32> {
 
 /// `[h, w]` scores in [0, 1]: a low background with many local peaks.
 fn dense_scores(width: usize, height: usize, rng: &mut Rng) -> Vec<f32> {
-    (0..width * height).map(|_| (rng.next_f64().powi(8)) as f32).collect()
+    (0..width * height)
+        .map(|_| (rng.next_f64().powi(8)) as f32)
+        .collect()
 }
 
 fn detect(c: &mut Criterion) {
@@ -39,7 +43,14 @@ fn detect(c: &mut Criterion) {
     let mut rng = Rng::new(11);
     for &(w, h) in support::sizes(SIZES) {
         let layouts = [
-            ("cells", KeypointLayout::Cells { cells_h: h / 8, cells_w: w / 8 }, cell_logits(w, h, &mut rng)),
+            (
+                "cells",
+                KeypointLayout::Cells {
+                    cells_h: h / 8,
+                    cells_w: w / 8,
+                },
+                cell_logits(w, h, &mut rng),
+            ),
             ("dense", KeypointLayout::Dense, dense_scores(w, h, &mut rng)),
         ];
         for (name, layout, raw) in layouts {
@@ -69,11 +80,16 @@ fn sample(c: &mut Criterion) {
             .collect();
         for (name, stride) in [("stride8", 8usize), ("stride1", 1)] {
             let (mh, mw) = (h / stride, w / stride);
-            let map: Vec<f32> = (0..DIM * mh * mw).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+            let map: Vec<f32> = (0..DIM * mh * mw)
+                .map(|_| rng.uniform(-1.0, 1.0) as f32)
+                .collect();
             let mut out = Vec::with_capacity(2000 * DIM);
-            group.bench_function(BenchmarkId::new(format!("{name}_2000kp"), format!("{w}x{h}")), |b| {
-                b.iter(|| sample_descriptors(&map, DIM, mh, mw, stride, &keypoints, &mut out));
-            });
+            group.bench_function(
+                BenchmarkId::new(format!("{name}_2000kp"), format!("{w}x{h}")),
+                |b| {
+                    b.iter(|| sample_descriptors(&map, DIM, mh, mw, stride, &keypoints, &mut out));
+                },
+            );
         }
     }
     group.finish();

@@ -15,7 +15,10 @@ const REFERENCES: &[usize] = &[1_000, 10_000, 100_000];
 
 fn project(c: &mut Criterion) {
     let mut rng = Rng::new(21);
-    let (mean, basis) = (support::unit_rows(&mut rng, 1, GLOBAL_DIM), support::unit_rows(&mut rng, REDUCED_DIM, GLOBAL_DIM));
+    let (mean, basis) = (
+        support::unit_rows(&mut rng, 1, GLOBAL_DIM),
+        support::unit_rows(&mut rng, REDUCED_DIM, GLOBAL_DIM),
+    );
     let pca = match Pca::new(&mean, &basis) {
         Ok(p) => p,
         Err(e) => return support::skip("retrieval/pca", e),
@@ -23,9 +26,12 @@ fn project(c: &mut Criterion) {
     let query = support::unit_rows(&mut rng, 1, GLOBAL_DIM);
     let mut reduced = vec![0.0f32; REDUCED_DIM];
     let mut group = c.benchmark_group("retrieval");
-    group.bench_function(BenchmarkId::new("pca_project", format!("{GLOBAL_DIM}_to_{REDUCED_DIM}")), |b| {
-        b.iter(|| pca.project(&query, &mut reduced));
-    });
+    group.bench_function(
+        BenchmarkId::new("pca_project", format!("{GLOBAL_DIM}_to_{REDUCED_DIM}")),
+        |b| {
+            b.iter(|| pca.project(&query, &mut reduced));
+        },
+    );
     group.finish();
 }
 

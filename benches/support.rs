@@ -17,7 +17,9 @@ use half::f16;
 use hfloc_core::camera::{Camera, CameraError};
 use hfloc_core::pose::{Pose, PoseError};
 use hfloc_core::rng::Rng;
-use hfloc_map::map::{BuildParams, DescriptorEncoding, MapCamera, MapData, MapImage, ObsDescriptors};
+use hfloc_map::map::{
+    BuildParams, DescriptorEncoding, MapCamera, MapData, MapImage, ObsDescriptors,
+};
 use hfloc_map::{ColmapError, MapError};
 use hfloc_net::{GrayImage, NetError, load_gray};
 use nalgebra::{Point2, Point3, UnitQuaternion, Vector3};
@@ -38,7 +40,10 @@ pub enum FixtureError {
     #[error(transparent)]
     Pose(#[from] PoseError),
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{0}")]
     Invalid(String),
 }
@@ -81,7 +86,11 @@ pub fn large() -> bool {
 /// The sizes of a scaling group to run: all of them when measuring, only the first (the
 /// smallest) in the smoke run, where the code path, not the number, is what matters.
 pub fn sizes<T>(all: &[T]) -> &[T] {
-    if measuring() { all } else { &all[..all.len().min(1)] }
+    if measuring() {
+        all
+    } else {
+        &all[..all.len().min(1)]
+    }
 }
 
 /// Short measurements: the machine is shared and noisy, and medians of 10 samples are what
@@ -117,7 +126,9 @@ pub fn normalise(v: &mut [f32]) {
 
 /// `rows × dim` random unit vectors.
 pub fn unit_rows(rng: &mut Rng, rows: usize, dim: usize) -> Vec<f32> {
-    let mut data: Vec<f32> = (0..rows * dim).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+    let mut data: Vec<f32> = (0..rows * dim)
+        .map(|_| rng.uniform(-1.0, 1.0) as f32)
+        .collect();
     data.chunks_exact_mut(dim).for_each(normalise);
     data
 }
@@ -130,7 +141,10 @@ pub fn to_f16(values: &[f32]) -> Vec<f16> {
 pub fn quantise_i8(values: &[f32]) -> (Vec<i8>, f32) {
     let max = values.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     let scale = if max > 0.0 { max / 127.0 } else { 1.0 };
-    let data = values.iter().map(|v| (v / scale).round().clamp(-127.0, 127.0) as i8).collect();
+    let data = values
+        .iter()
+        .map(|v| (v / scale).round().clamp(-127.0, 127.0) as i8)
+        .collect();
     (data, scale)
 }
 
@@ -148,7 +162,13 @@ pub struct Observations {
 
 /// `rows` observations of `rows / track` points (`track` observations per point, as in a
 /// map built from overlapping references) and `queries` query descriptors.
-pub fn observations(rows: usize, dim: usize, track: usize, queries: usize, seed: u64) -> Observations {
+pub fn observations(
+    rows: usize,
+    dim: usize,
+    track: usize,
+    queries: usize,
+    seed: u64,
+) -> Observations {
     let mut rng = Rng::new(seed);
     let n_points = rows.div_ceil(track.max(1)).max(1);
     let centres = unit_rows(&mut rng, n_points, dim);
@@ -172,12 +192,22 @@ pub fn observations(rows: usize, dim: usize, track: usize, queries: usize, seed:
         let point = rng.below(n_points);
         query.extend(noisy(&mut rng, point, 0.08));
     }
-    Observations { dim, db, db_point, queries: query }
+    Observations {
+        dim,
+        db,
+        db_point,
+        queries: query,
+    }
 }
 
 /// The Strecha fountain-P11 camera (PINHOLE, from its cameras.txt).
 pub fn fountain_camera() -> Result<Camera, FixtureError> {
-    Ok(Camera::from_colmap("PINHOLE", 1024, 683, &[919.826667, 921.836562, 506.563333, 335.433950])?)
+    Ok(Camera::from_colmap(
+        "PINHOLE",
+        1024,
+        683,
+        &[919.826667, 921.836562, 506.563333, 335.433950],
+    )?)
 }
 
 /// 2D-3D correspondences seen by a known camera, a fraction of them outliers.
@@ -217,11 +247,15 @@ pub fn pnp_scene(count: usize, outlier_ratio: f64, seed: u64) -> Result<PnpScene
         let px = if outlier {
             Point2::new(rng.uniform(0.0, w), rng.uniform(0.0, h))
         } else {
-            let Some(px) = camera.project(&p_cam) else { continue };
+            let Some(px) = camera.project(&p_cam) else {
+                continue;
+            };
             Point2::new(px.x + rng.uniform(-1.0, 1.0), px.y + rng.uniform(-1.0, 1.0))
         };
         scene.keypoints.push([px.x as f32, px.y as f32]);
-        scene.points.push([world.x as f32, world.y as f32, world.z as f32]);
+        scene
+            .points
+            .push([world.x as f32, world.y as f32, world.z as f32]);
         scene.inlier.push(!outlier);
     }
     Ok(scene)
@@ -259,7 +293,9 @@ pub fn scene_dir(scene: &str) -> Option<PathBuf> {
 
 /// The first query of dataset `scene` (see [`scene_dir`]) with its ground truth.
 pub fn scene_query(scene: &str) -> Result<StrechaQuery, FixtureError> {
-    let dir = scene_dir(scene).ok_or_else(|| FixtureError::Missing { path: root().join("maps").join(scene) })?;
+    let dir = scene_dir(scene).ok_or_else(|| FixtureError::Missing {
+        path: root().join("maps").join(scene),
+    })?;
     let queries = dir.join("queries.txt");
     let names = hfloc_map::read_name_list(&queries)?;
     let name = names
@@ -270,13 +306,23 @@ pub fn scene_query(scene: &str) -> Result<StrechaQuery, FixtureError> {
     let entry = model
         .image_by_name(&name)
         .ok_or_else(|| FixtureError::Invalid(format!("{}: no image {name}", dir.display())))?;
-    let colmap_camera = model
-        .camera_of(entry)
-        .ok_or_else(|| FixtureError::Invalid(format!("{}: image {name} has no camera", dir.display())))?;
-    let camera = Camera::from_colmap(&colmap_camera.model, colmap_camera.width, colmap_camera.height, &colmap_camera.params)?;
+    let colmap_camera = model.camera_of(entry).ok_or_else(|| {
+        FixtureError::Invalid(format!("{}: image {name} has no camera", dir.display()))
+    })?;
+    let camera = Camera::from_colmap(
+        &colmap_camera.model,
+        colmap_camera.width,
+        colmap_camera.height,
+        &colmap_camera.params,
+    )?;
     let pose = Pose::from_colmap(entry.qvec, entry.tvec)?;
     let image = load_gray(&dir.join("images").join(&name))?;
-    Ok(StrechaQuery { name, image, camera, pose })
+    Ok(StrechaQuery {
+        name,
+        image,
+        camera,
+        pose,
+    })
 }
 
 /// One reference image of a map under construction.
@@ -309,7 +355,10 @@ pub struct MapShapeSpec {
 
 /// Builds a [`MapData`] satisfying every invariant (point → image CSR included) from
 /// per-image observations.
-pub fn assemble_map(spec: MapShapeSpec, images: &[ImageObservations]) -> Result<MapData, FixtureError> {
+pub fn assemble_map(
+    spec: MapShapeSpec,
+    images: &[ImageObservations],
+) -> Result<MapData, FixtureError> {
     let global_dim = spec.pca_mean.len();
     let reduced = spec.pca_basis.len().checked_div(global_dim).unwrap_or(0);
     let n_points = spec.points_xyz.len();
@@ -317,14 +366,19 @@ pub fn assemble_map(spec: MapShapeSpec, images: &[ImageObservations]) -> Result<
     let mut map_images = Vec::with_capacity(images.len());
     let (mut obs_point, mut obs_xy, mut desc) = (Vec::new(), Vec::new(), Vec::new());
     for (index, image) in images.iter().enumerate() {
-        if image.xy.len() != image.points.len() || image.descriptors.len() != image.points.len() * spec.dim {
-            return Err(FixtureError::Invalid(format!("image {}: observation arrays disagree", image.name)));
+        if image.xy.len() != image.points.len()
+            || image.descriptors.len() != image.points.len() * spec.dim
+        {
+            return Err(FixtureError::Invalid(format!(
+                "image {}: observation arrays disagree",
+                image.name
+            )));
         }
         let start = obs_point.len() as u32;
         for &point in &image.points {
-            let list = point_images
-                .get_mut(point as usize)
-                .ok_or_else(|| FixtureError::Invalid(format!("image {}: point {point} out of range", image.name)))?;
+            let list = point_images.get_mut(point as usize).ok_or_else(|| {
+                FixtureError::Invalid(format!("image {}: point {point} out of range", image.name))
+            })?;
             if list.last() != Some(&(index as u32)) {
                 list.push(index as u32);
             }
@@ -382,22 +436,42 @@ pub fn assemble_map(spec: MapShapeSpec, images: &[ImageObservations]) -> Result<
 
 /// The fountain camera as a map camera.
 pub fn fountain_map_camera() -> MapCamera {
-    MapCamera { model: "PINHOLE".into(), width: 1024, height: 683, params: vec![919.826667, 921.836562, 506.563333, 335.433950] }
+    MapCamera {
+        model: "PINHOLE".into(),
+        width: 1024,
+        height: 683,
+        params: vec![919.826667, 921.836562, 506.563333, 335.433950],
+    }
 }
 
 /// Distractor references: `count` images of `per_image` random observations each, over a
 /// pool of points starting at `first_point`, consecutive images sharing most points (a
 /// path), poses spread along x. Their descriptors match nothing a real frame produces.
-pub fn distractor_images(count: usize, per_image: usize, first_point: u32, n_points: u32, dim: usize, rng: &mut Rng) -> Vec<ImageObservations> {
+pub fn distractor_images(
+    count: usize,
+    per_image: usize,
+    first_point: u32,
+    n_points: u32,
+    dim: usize,
+    rng: &mut Rng,
+) -> Vec<ImageObservations> {
     (0..count)
         .map(|i| {
-            let points: Vec<u32> =
-                (0..per_image).map(|j| first_point + ((i * 97 + j) % n_points as usize) as u32).collect();
+            let points: Vec<u32> = (0..per_image)
+                .map(|j| first_point + ((i * 97 + j) % n_points as usize) as u32)
+                .collect();
             ImageObservations {
                 name: format!("distractor{i:03}.jpg"),
                 qvec: [1.0, 0.0, 0.0, 0.0],
                 tvec: [i as f64 * 0.5, 0.0, 0.0],
-                xy: (0..per_image).map(|_| [rng.uniform(0.0, 1024.0) as f32, rng.uniform(0.0, 683.0) as f32]).collect(),
+                xy: (0..per_image)
+                    .map(|_| {
+                        [
+                            rng.uniform(0.0, 1024.0) as f32,
+                            rng.uniform(0.0, 683.0) as f32,
+                        ]
+                    })
+                    .collect(),
                 descriptors: unit_rows(rng, per_image, dim),
                 points,
             }
@@ -425,7 +499,11 @@ pub fn median(values: &mut [f64]) -> f64 {
     }
     values.sort_by(f64::total_cmp);
     let mid = values.len() / 2;
-    if values.len() % 2 == 1 { values[mid] } else { 0.5 * (values[mid - 1] + values[mid]) }
+    if values.len() % 2 == 1 {
+        values[mid]
+    } else {
+        0.5 * (values[mid - 1] + values[mid])
+    }
 }
 
 #[cfg(test)]
@@ -487,7 +565,10 @@ mod tests {
     #[test]
     fn back_projection_reprojects_to_the_pixel() {
         let camera = fountain_camera().unwrap();
-        let pose = Pose::from_rotation_and_center(UnitQuaternion::from_euler_angles(0.2, -0.1, 0.4), &Point3::new(1.0, 2.0, 3.0));
+        let pose = Pose::from_rotation_and_center(
+            UnitQuaternion::from_euler_angles(0.2, -0.1, 0.4),
+            &Point3::new(1.0, 2.0, 3.0),
+        );
         let p = back_project(&camera, &pose, [300.0, 200.0], 7.0);
         let world = Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
         let px = camera.project(&pose.transform(&world).coords).unwrap();

@@ -18,27 +18,51 @@ use hfloc_core::camera::CameraModel;
 use hfloc_core::ransac::{PnpRansac, PnpRansacConfig};
 
 fn io_error(path: &Path) -> impl Fn(std::io::Error) -> FixtureError + '_ {
-    move |source| FixtureError::Io { path: path.to_path_buf(), source }
+    move |source| FixtureError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn write_scene(path: &Path, scene: &PnpScene) -> Result<(), FixtureError> {
     let CameraModel::Pinhole { fx, fy, cx, cy } = scene.camera.model else {
-        return Err(FixtureError::Invalid("the peer file format holds PINHOLE cameras only".into()));
+        return Err(FixtureError::Invalid(
+            "the peer file format holds PINHOLE cameras only".into(),
+        ));
     };
     let (q, t) = scene.truth.to_colmap();
-    let mut text = format!("camera PINHOLE {} {} {fx} {fy} {cx} {cy}\n", scene.camera.width, scene.camera.height);
-    text.push_str(&format!("truth {} {} {} {} {} {} {}\n", q[0], q[1], q[2], q[3], t[0], t[1], t[2]));
+    let mut text = format!(
+        "camera PINHOLE {} {} {fx} {fy} {cx} {cy}\n",
+        scene.camera.width, scene.camera.height
+    );
+    text.push_str(&format!(
+        "truth {} {} {} {} {} {} {}\n",
+        q[0], q[1], q[2], q[3], t[0], t[1], t[2]
+    ));
     for ((k, p), inlier) in scene.keypoints.iter().zip(&scene.points).zip(&scene.inlier) {
-        text.push_str(&format!("{} {} {} {} {} {}\n", k[0], k[1], p[0], p[1], p[2], u8::from(*inlier)));
+        text.push_str(&format!(
+            "{} {} {} {} {} {}\n",
+            k[0],
+            k[1],
+            p[0],
+            p[1],
+            p[2],
+            u8::from(*inlier)
+        ));
     }
     std::fs::write(path, text).map_err(io_error(path))
 }
 
 fn main() -> Result<(), FixtureError> {
     let mut args = std::env::args().skip(1);
-    let out = PathBuf::from(args.next().ok_or_else(|| FixtureError::Invalid("usage: pnp_peer OUT_DIR [REPEAT]".into()))?);
+    let out = PathBuf::from(
+        args.next()
+            .ok_or_else(|| FixtureError::Invalid("usage: pnp_peer OUT_DIR [REPEAT]".into()))?,
+    );
     let repeat: usize = match args.next() {
-        Some(r) => r.parse().map_err(|_| FixtureError::Invalid(format!("REPEAT {r:?} is not a count")))?,
+        Some(r) => r
+            .parse()
+            .map_err(|_| FixtureError::Invalid(format!("REPEAT {r:?} is not a count")))?,
         None => 50,
     };
     std::fs::create_dir_all(&out).map_err(io_error(&out))?;

@@ -54,7 +54,12 @@ pub struct ThreadStats {
 }
 
 impl ThreadStats {
-    const ZERO: Self = Self { system_calls: 0, system_calls_in_scope: 0, arena_allocations: 0, overflows: 0 };
+    const ZERO: Self = Self {
+        system_calls: 0,
+        system_calls_in_scope: 0,
+        arena_allocations: 0,
+        overflows: 0,
+    };
 }
 
 fn bump_stats(f: impl FnOnce(&mut ThreadStats)) {
@@ -85,14 +90,19 @@ pub fn reserve(bytes: usize) -> bool {
     if !BASE.load(Ordering::Acquire).is_null() {
         return true;
     }
-    let Ok(layout) = Layout::from_size_align(bytes.max(4096), 4096) else { return false };
+    let Ok(layout) = Layout::from_size_align(bytes.max(4096), 4096) else {
+        return false;
+    };
     // SAFETY: the layout has a non-zero size.
     let base = unsafe { System.alloc(layout) };
     if base.is_null() {
         return false;
     }
     SLOT_SIZE.store(layout.size() / SLOTS, Ordering::Release);
-    if BASE.compare_exchange(ptr::null_mut(), base, Ordering::AcqRel, Ordering::Acquire).is_err() {
+    if BASE
+        .compare_exchange(ptr::null_mut(), base, Ordering::AcqRel, Ordering::Acquire)
+        .is_err()
+    {
         // SAFETY: `base` came from `System.alloc(layout)` just above and was never shared.
         unsafe { System.dealloc(base, layout) };
     }
@@ -103,12 +113,16 @@ pub fn reserve(bytes: usize) -> bool {
 pub fn scope<R>(f: impl FnOnce() -> R) -> R {
     let outermost = SCOPE_DEPTH.try_with(|d| d.get() == 0).unwrap_or(false);
     if outermost {
-        if ACTIVE_SCOPES.compare_exchange(0, 1, Ordering::AcqRel, Ordering::Acquire).is_ok() {
+        if ACTIVE_SCOPES
+            .compare_exchange(0, 1, Ordering::AcqRel, Ordering::Acquire)
+            .is_ok()
+        {
             // Nobody else can allocate in the region now: move to the next slot with no live
             // block and rewind it; if none is free, keep filling the current one.
             let current = CURRENT.load(Ordering::Acquire);
-            if let Some(next) =
-                (1..=SLOTS).map(|k| (current + k) % SLOTS).find(|&k| LIVE[k].load(Ordering::Acquire) == 0)
+            if let Some(next) = (1..=SLOTS)
+                .map(|k| (current + k) % SLOTS)
+                .find(|&k| LIVE[k].load(Ordering::Acquire) == 0)
             {
                 OFFSET[next].store(0, Ordering::Release);
                 CURRENT.store(next, Ordering::Release);
@@ -154,7 +168,8 @@ fn bump(layout: Layout) -> *mut u8 {
         let Some(end) = start.checked_add(layout.size()).filter(|e| *e <= size) else {
             return ptr::null_mut();
         };
-        match OFFSET[slot].compare_exchange_weak(current, end, Ordering::AcqRel, Ordering::Acquire) {
+        match OFFSET[slot].compare_exchange_weak(current, end, Ordering::AcqRel, Ordering::Acquire)
+        {
             Ok(_) => {
                 LIVE[slot].fetch_add(1, Ordering::AcqRel);
                 HIGH_WATER.fetch_max(end, Ordering::Relaxed);
@@ -168,7 +183,8 @@ fn bump(layout: Layout) -> *mut u8 {
 /// Frees a region block: bookkeeping, plus rewinding the bump pointer when it was the last
 /// block of its slot (tensors often die in the reverse order of their birth).
 fn release(p: *mut u8, slot: usize, size: usize) {
-    let slot_base = BASE.load(Ordering::Acquire) as usize + slot * SLOT_SIZE.load(Ordering::Acquire);
+    let slot_base =
+        BASE.load(Ordering::Acquire) as usize + slot * SLOT_SIZE.load(Ordering::Acquire);
     let start = p as usize - slot_base;
     let _ = OFFSET[slot].compare_exchange(start + size, start, Ordering::AcqRel, Ordering::Acquire);
     LIVE[slot].fetch_sub(1, Ordering::AcqRel);

@@ -39,14 +39,26 @@ impl OutputLayout {
         width: usize,
         outputs: &[(String, Vec<usize>)],
     ) -> Result<Self, NetError> {
-        let err = |message: String| NetError::Contract { path: path.to_path_buf(), message };
-        let mut layout = OutputLayout { height, width, keypoints: None, local: None, global: None };
+        let err = |message: String| NetError::Contract {
+            path: path.to_path_buf(),
+            message,
+        };
+        let mut layout = OutputLayout {
+            height,
+            width,
+            keypoints: None,
+            local: None,
+            global: None,
+        };
         for (index, (name, shape)) in outputs.iter().enumerate() {
             match name.as_str() {
                 KEYPOINTS => {
                     let kind = match shape.as_slice() {
                         [1, 65, h, w] if *h * CELL == height && *w * CELL == width => {
-                            KeypointLayout::Cells { cells_h: *h, cells_w: *w }
+                            KeypointLayout::Cells {
+                                cells_h: *h,
+                                cells_w: *w,
+                            }
                         }
                         [1, 1, h, w] if *h == height && *w == width => KeypointLayout::Dense,
                         _ => {
@@ -67,7 +79,12 @@ impl OutputLayout {
                             shape.len()
                         )));
                     };
-                    if *h == 0 || *w == 0 || height % h != 0 || width % w != 0 || height / h != width / w {
+                    if *h == 0
+                        || *w == 0
+                        || height % h != 0
+                        || width % w != 0
+                        || height / h != width / w
+                    {
                         return Err(err(format!(
                             "output `{LOCAL}` has shape {shape:?}: the input {height}x{width} is not an \
                              integer stride of it in both axes (expected [1, D, {height}/s, {width}/s])"
@@ -91,8 +108,16 @@ impl OutputLayout {
             }
         }
         match (layout.keypoints.is_some(), layout.local.is_some()) {
-            (true, false) => return Err(err(format!("output `{LOCAL}` is missing: `{KEYPOINTS}` needs it"))),
-            (false, true) => return Err(err(format!("output `{KEYPOINTS}` is missing: `{LOCAL}` needs it"))),
+            (true, false) => {
+                return Err(err(format!(
+                    "output `{LOCAL}` is missing: `{KEYPOINTS}` needs it"
+                )));
+            }
+            (false, true) => {
+                return Err(err(format!(
+                    "output `{KEYPOINTS}` is missing: `{LOCAL}` needs it"
+                )));
+            }
             _ => {}
         }
         if layout.local.is_none() && layout.global.is_none() {
@@ -117,7 +142,9 @@ mod tests {
     use super::*;
 
     fn outputs(list: &[(&str, &[usize])]) -> Vec<(String, Vec<usize>)> {
-        list.iter().map(|(n, s)| (n.to_string(), s.to_vec())).collect()
+        list.iter()
+            .map(|(n, s)| (n.to_string(), s.to_vec()))
+            .collect()
     }
 
     fn check(list: &[(&str, &[usize])]) -> Result<OutputLayout, NetError> {
@@ -132,16 +159,27 @@ mod tests {
             ("global_descriptor", &[1, 1024]),
         ])
         .unwrap();
-        assert_eq!(layout.keypoints, Some((0, KeypointLayout::Cells { cells_h: 30, cells_w: 40 })));
+        assert_eq!(
+            layout.keypoints,
+            Some((
+                0,
+                KeypointLayout::Cells {
+                    cells_h: 30,
+                    cells_w: 40
+                }
+            ))
+        );
         assert_eq!(layout.local, Some((1, 128, 8)));
         assert_eq!(layout.global, Some((2, 1024)));
     }
 
     #[test]
     fn dense_teacher_outputs_have_stride_one() {
-        let layout =
-            check(&[("keypoint_scores", &[1, 1, 240, 320]), ("local_descriptors", &[1, 128, 240, 320])])
-                .unwrap();
+        let layout = check(&[
+            ("keypoint_scores", &[1, 1, 240, 320]),
+            ("local_descriptors", &[1, 128, 240, 320]),
+        ])
+        .unwrap();
         assert_eq!(layout.keypoints, Some((0, KeypointLayout::Dense)));
         assert_eq!(layout.local, Some((1, 128, 1)));
         assert!(!layout.has_global());
@@ -149,26 +187,43 @@ mod tests {
 
     #[test]
     fn global_only_model_is_accepted() {
-        assert!(check(&[("global_descriptor", &[1, 4096])]).unwrap().has_global());
+        assert!(
+            check(&[("global_descriptor", &[1, 4096])])
+                .unwrap()
+                .has_global()
+        );
     }
 
     #[test]
     fn missing_descriptors_name_the_output() {
-        let e = check(&[("keypoint_scores", &[1, 65, 30, 40])]).unwrap_err().to_string();
-        assert!(e.contains("local_descriptors") && e.contains("missing"), "{e}");
+        let e = check(&[("keypoint_scores", &[1, 65, 30, 40])])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("local_descriptors") && e.contains("missing"),
+            "{e}"
+        );
     }
 
     #[test]
     fn wrong_rank_names_output_and_expected_shape() {
-        let e = check(&[("global_descriptor", &[1, 16, 1, 1])]).unwrap_err().to_string();
-        assert!(e.contains("global_descriptor") && e.contains("[1, G]"), "{e}");
+        let e = check(&[("global_descriptor", &[1, 16, 1, 1])])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("global_descriptor") && e.contains("[1, G]"),
+            "{e}"
+        );
     }
 
     #[test]
     fn non_divisible_stride_is_refused() {
-        let e = check(&[("keypoint_scores", &[1, 65, 30, 40]), ("local_descriptors", &[1, 128, 7, 40])])
-            .unwrap_err()
-            .to_string();
+        let e = check(&[
+            ("keypoint_scores", &[1, 65, 30, 40]),
+            ("local_descriptors", &[1, 128, 7, 40]),
+        ])
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("stride"), "{e}");
     }
 

@@ -3,11 +3,11 @@
 use std::path::Path;
 use std::time::Instant;
 
+use crate::NetError;
 use crate::contract::OutputLayout;
 use crate::model::{Model, ModelConfig};
 use crate::postprocess::{DetectorConfig, KeypointDetector, sample_descriptors};
 use crate::preprocess::Resampler;
-use crate::NetError;
 
 /// The networks one extractor runs: the paper's HF-Net, or its two-network configuration.
 #[derive(Debug)]
@@ -54,10 +54,15 @@ impl ModelSet {
                 if !global.layout().has_global() || global.layout().has_local() {
                     return Err(NetError::Contract {
                         path: path.to_path_buf(),
-                        message: "a global model must carry `global_descriptor` and no local outputs".into(),
+                        message:
+                            "a global model must carry `global_descriptor` and no local outputs"
+                                .into(),
                     });
                 }
-                Ok(Self::TwoNetwork { local: first, global })
+                Ok(Self::TwoNetwork {
+                    local: first,
+                    global,
+                })
             }
         }
     }
@@ -72,7 +77,9 @@ impl ModelSet {
     pub fn identity(&self) -> String {
         match self {
             Self::HfNet(m) | Self::LocalOnly(m) => m.identity().to_owned(),
-            Self::TwoNetwork { local, global } => format!("{}+{}", local.identity(), global.identity()),
+            Self::TwoNetwork { local, global } => {
+                format!("{}+{}", local.identity(), global.identity())
+            }
         }
     }
 }
@@ -88,7 +95,10 @@ pub struct ExtractTimings {
 
 impl ExtractTimings {
     pub fn total_ms(&self) -> f64 {
-        self.preprocess_ms + self.local_inference_ms + self.global_inference_ms + self.postprocess_ms
+        self.preprocess_ms
+            + self.local_inference_ms
+            + self.global_inference_ms
+            + self.postprocess_ms
     }
 }
 
@@ -155,7 +165,12 @@ impl FeatureExtractor {
             });
         };
         let detector = KeypointDetector::new(kind, layout.height, layout.width, detector);
-        Ok(Self { models, detector, local_resampler: None, global_resampler: None })
+        Ok(Self {
+            models,
+            detector,
+            local_resampler: None,
+            global_resampler: None,
+        })
     }
 
     pub fn models(&self) -> &ModelSet {
@@ -205,7 +220,8 @@ impl FeatureExtractor {
             ModelSet::HfNet(m) | ModelSet::LocalOnly(m) => (m, None),
             ModelSet::TwoNetwork { local, global } => (local, Some(global)),
         };
-        let local_resampler = resampler_for(&mut self.local_resampler, width, height, local.layout());
+        let local_resampler =
+            resampler_for(&mut self.local_resampler, width, height, local.layout());
         local.with_input(|input| local_resampler.resample(pixels, stride, input))??;
         let scale = local_resampler.scale_to_source();
         timings.preprocess_ms = ms_since(t0);
@@ -221,11 +237,24 @@ impl FeatureExtractor {
             message: format!("no f32 output `{name}`"),
         };
         if let (Some((ki, _)), Some((li, dim, stride_px))) = (layout.keypoints, layout.local) {
-            let scores = outputs.slice(ki).ok_or_else(|| missing("keypoint_scores"))?;
-            self.detector.detect(scores, &mut out.keypoints, &mut out.scores)?;
-            let map = outputs.slice(li).ok_or_else(|| missing("local_descriptors"))?;
+            let scores = outputs
+                .slice(ki)
+                .ok_or_else(|| missing("keypoint_scores"))?;
+            self.detector
+                .detect(scores, &mut out.keypoints, &mut out.scores)?;
+            let map = outputs
+                .slice(li)
+                .ok_or_else(|| missing("local_descriptors"))?;
             let (mh, mw) = (layout.height / stride_px, layout.width / stride_px);
-            sample_descriptors(map, dim, mh, mw, stride_px, &out.keypoints, &mut out.descriptors);
+            sample_descriptors(
+                map,
+                dim,
+                mh,
+                mw,
+                stride_px,
+                &out.keypoints,
+                &mut out.descriptors,
+            );
             out.dim = dim;
             for kp in &mut out.keypoints {
                 // Pixel centre of network pixel (i, j) in source pixels, COLMAP's convention
@@ -235,14 +264,19 @@ impl FeatureExtractor {
         }
         out.global.clear();
         if let Some((gi, _)) = layout.global {
-            out.global.extend_from_slice(outputs.slice(gi).ok_or_else(|| missing("global_descriptor"))?);
+            out.global.extend_from_slice(
+                outputs
+                    .slice(gi)
+                    .ok_or_else(|| missing("global_descriptor"))?,
+            );
         }
         drop(outputs);
         timings.postprocess_ms = ms_since(t2);
 
         if let Some(global) = global {
             let t3 = Instant::now();
-            let resampler = resampler_for(&mut self.global_resampler, width, height, global.layout());
+            let resampler =
+                resampler_for(&mut self.global_resampler, width, height, global.layout());
             global.with_input(|input| resampler.resample(pixels, stride, input))??;
             timings.preprocess_ms += ms_since(t3);
             let t4 = Instant::now();
@@ -261,8 +295,15 @@ impl FeatureExtractor {
     }
 }
 
-fn resampler_for<'a>(slot: &'a mut Option<Resampler>, width: usize, height: usize, layout: &OutputLayout) -> &'a mut Resampler {
-    let fits = slot.as_ref().is_some_and(|r| r.source_size() == (width, height));
+fn resampler_for<'a>(
+    slot: &'a mut Option<Resampler>,
+    width: usize,
+    height: usize,
+    layout: &OutputLayout,
+) -> &'a mut Resampler {
+    let fits = slot
+        .as_ref()
+        .is_some_and(|r| r.source_size() == (width, height));
     if !fits {
         *slot = Some(Resampler::new(width, height, layout.width, layout.height));
     }

@@ -19,7 +19,11 @@ pub struct ModelConfig {
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        Self { height: 480, width: 640, threads: 1 }
+        Self {
+            height: 480,
+            width: 640,
+            threads: 1,
+        }
     }
 }
 
@@ -40,7 +44,10 @@ pub struct Model {
 
 impl std::fmt::Debug for Model {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Model").field("path", &self.path).field("layout", &self.layout).finish()
+        f.debug_struct("Model")
+            .field("path", &self.path)
+            .field("layout", &self.layout)
+            .finish()
     }
 }
 
@@ -51,7 +58,10 @@ pub struct ModelOutputs(pub TVec<TValue>);
 impl ModelOutputs {
     /// The f32 data of output `index`.
     pub fn slice(&self, index: usize) -> Option<&[f32]> {
-        self.0.get(index).and_then(|t| t.as_plain_ram()).and_then(|v| v.as_slice::<f32>().ok())
+        self.0
+            .get(index)
+            .and_then(|t| t.as_plain_ram())
+            .and_then(|v| v.as_slice::<f32>().ok())
     }
 }
 
@@ -72,7 +82,9 @@ fn exclude_faulty_kernels() {
     {
         static ONCE: std::sync::Once = std::sync::Once::new();
         ONCE.call_once(|| {
-            if let Err(e) = tract_data::knobs::set_config_global("TRACT_CPU_ISA", EXCLUDED_TRACT_KERNELS) {
+            if let Err(e) =
+                tract_data::knobs::set_config_global("TRACT_CPU_ISA", EXCLUDED_TRACT_KERNELS)
+            {
                 log::warn!("could not keep tract's faulty kernels out: {e:#}");
             }
         });
@@ -82,10 +94,20 @@ fn exclude_faulty_kernels() {
 /// The fixed `[1, 1, H, W]` input size an ONNX file declares, if it declares one.
 pub fn declared_input_size(path: &Path) -> Result<Option<(usize, usize)>, NetError> {
     exclude_faulty_kernels();
-    let load_err = |e: TractError| NetError::Load { path: path.to_path_buf(), message: format!("{e:#}") };
+    let load_err = |e: TractError| NetError::Load {
+        path: path.to_path_buf(),
+        message: format!("{e:#}"),
+    };
     let model = tract_onnx::onnx().model_for_path(path).map_err(load_err)?;
     let fact = model.input_fact(0).map_err(load_err)?;
-    let dims: Option<Vec<usize>> = fact.shape.dims().map(|d| tract_onnx::tract_hir::infer::Factoid::concretize(d).and_then(|d| tract_onnx::prelude::tract_data::internal::DimLike::to_usize(&d).ok())).collect();
+    let dims: Option<Vec<usize>> = fact
+        .shape
+        .dims()
+        .map(|d| {
+            tract_onnx::tract_hir::infer::Factoid::concretize(d)
+                .and_then(|d| tract_onnx::prelude::tract_data::internal::DimLike::to_usize(&d).ok())
+        })
+        .collect();
     Ok(match dims.as_deref() {
         Some([1, 1, h, w]) => Some((*h, *w)),
         _ => None,
@@ -96,36 +118,62 @@ impl Model {
     /// Loads `path`, fixes the input to `[1, 1, height, width]`, optimises and checks the contract.
     pub fn load(path: &Path, config: &ModelConfig) -> Result<Self, NetError> {
         exclude_faulty_kernels();
-        if config.height % 8 != 0 || config.width % 8 != 0 || config.height == 0 || config.width == 0 {
+        if config.height % 8 != 0
+            || config.width % 8 != 0
+            || config.height == 0
+            || config.width == 0
+        {
             return Err(NetError::Config(format!(
                 "model input {}x{} must be non-zero multiples of 8",
                 config.width, config.height
             )));
         }
-        let load_err = |e: TractError| NetError::Load { path: path.to_path_buf(), message: format!("{e:#}") };
-        let contract_err = |message: String| NetError::Contract { path: path.to_path_buf(), message };
-        let bytes = std::fs::read(path)
-            .map_err(|e| NetError::Load { path: path.to_path_buf(), message: e.to_string() })?;
+        let load_err = |e: TractError| NetError::Load {
+            path: path.to_path_buf(),
+            message: format!("{e:#}"),
+        };
+        let contract_err = |message: String| NetError::Contract {
+            path: path.to_path_buf(),
+            message,
+        };
+        let bytes = std::fs::read(path).map_err(|e| NetError::Load {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
         let identity = format!(
             "{}:{:016x}",
-            path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+            path.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
             fnv1a64(&bytes)
         );
-        let mut model = tract_onnx::onnx().model_for_read(&mut bytes.as_slice()).map_err(load_err)?;
+        let mut model = tract_onnx::onnx()
+            .model_for_read(&mut bytes.as_slice())
+            .map_err(load_err)?;
 
         let inputs = model.input_outlets().map_err(load_err)?.to_vec();
         if inputs.len() != 1 {
-            return Err(contract_err(format!("has {} inputs, expected exactly one named `image`", inputs.len())));
+            return Err(contract_err(format!(
+                "has {} inputs, expected exactly one named `image`",
+                inputs.len()
+            )));
         }
         let input_name = model.node(inputs[0].node).name.clone();
         if input_name != "image" {
-            return Err(contract_err(format!("input is named `{input_name}`, expected `image` [1, 1, H, W]")));
+            return Err(contract_err(format!(
+                "input is named `{input_name}`, expected `image` [1, 1, H, W]"
+            )));
         }
         let output_names: Vec<String> = model
             .output_outlets()
             .map_err(load_err)?
             .iter()
-            .map(|o| model.outlet_label(*o).map(str::to_owned).unwrap_or_else(|| model.node(o.node).name.clone()))
+            .map(|o| {
+                model
+                    .outlet_label(*o)
+                    .map(str::to_owned)
+                    .unwrap_or_else(|| model.node(o.node).name.clone())
+            })
             .collect();
         model
             .set_input_fact(0, f32::fact([1, 1, config.height, config.width]).into())
@@ -133,7 +181,9 @@ impl Model {
         // The output shapes an exporter declares hold for its own input size only; dropping them
         // lets one file run at any configured size (the contract checks the shapes below).
         for index in 0..output_names.len() {
-            model.set_output_fact(index, InferenceFact::default()).map_err(load_err)?;
+            model
+                .set_output_fact(index, InferenceFact::default())
+                .map_err(load_err)?;
         }
         let typed = model.into_optimized().map_err(load_err)?;
 
@@ -141,25 +191,43 @@ impl Model {
         for (index, name) in output_names.into_iter().enumerate() {
             let fact = typed.output_fact(index).map_err(load_err)?;
             if fact.datum_type != f32::datum_type() {
-                return Err(contract_err(format!("output `{name}` is {:?}, expected f32", fact.datum_type)));
+                return Err(contract_err(format!(
+                    "output `{name}` is {:?}, expected f32",
+                    fact.datum_type
+                )));
             }
             let shape = fact
                 .shape
                 .as_concrete()
-                .ok_or_else(|| contract_err(format!("output `{name}` has a symbolic shape {:?}", fact.shape)))?
+                .ok_or_else(|| {
+                    contract_err(format!(
+                        "output `{name}` has a symbolic shape {:?}",
+                        fact.shape
+                    ))
+                })?
                 .to_vec();
             outputs.push((name, shape));
         }
         let layout = OutputLayout::from_outputs(path, config.height, config.width, &outputs)?;
 
         let options = RunOptions {
-            executor: (config.threads > 1).then(|| tract_linalg::multithread::Executor::multithread(config.threads)),
+            executor: (config.threads > 1)
+                .then(|| tract_linalg::multithread::Executor::multithread(config.threads)),
             ..RunOptions::default()
         };
-        let plan: Plan = typed.into_runnable_with_options(&options).map_err(load_err)?;
+        let plan: Plan = typed
+            .into_runnable_with_options(&options)
+            .map_err(load_err)?;
         let state = plan.spawn().map_err(load_err)?;
-        let input = Arc::new(Tensor::zero::<f32>(&[1, 1, config.height, config.width]).map_err(load_err)?);
-        Ok(Self { path: path.to_path_buf(), layout, state, input, identity })
+        let input =
+            Arc::new(Tensor::zero::<f32>(&[1, 1, config.height, config.width]).map_err(load_err)?);
+        Ok(Self {
+            path: path.to_path_buf(),
+            layout,
+            state,
+            input,
+            identity,
+        })
     }
 
     pub fn path(&self) -> &Path {
@@ -179,11 +247,18 @@ impl Model {
     /// before [`Self::run`].
     pub fn with_input<R>(&mut self, fill: impl FnOnce(&mut [f32]) -> R) -> Result<R, NetError> {
         let path = &self.path;
-        let err = |message: String| NetError::Inference { path: path.clone(), message };
+        let err = |message: String| NetError::Inference {
+            path: path.clone(),
+            message,
+        };
         let tensor = Arc::get_mut(&mut self.input)
             .ok_or_else(|| err("input tensor still borrowed by a previous run".into()))?;
-        let mut view = tensor.as_plain_ram_mut().ok_or_else(|| err("input tensor is not in plain memory".into()))?;
-        let slice = view.as_slice_mut::<f32>().map_err(|e| err(format!("{e:#}")))?;
+        let mut view = tensor
+            .as_plain_ram_mut()
+            .ok_or_else(|| err("input tensor is not in plain memory".into()))?;
+        let slice = view
+            .as_slice_mut::<f32>()
+            .map_err(|e| err(format!("{e:#}")))?;
         Ok(fill(slice))
     }
 
@@ -193,11 +268,16 @@ impl Model {
         let state = &mut self.state;
         crate::arena::scope(|| state.run(tvec!(input)))
             .map(ModelOutputs)
-            .map_err(|e| NetError::Inference { path: self.path.clone(), message: format!("{e:#}") })
+            .map_err(|e| NetError::Inference {
+                path: self.path.clone(),
+                message: format!("{e:#}"),
+            })
     }
 }
 
 /// FNV-1a: a dependency-free identity hash of model bytes (not a security measure).
 fn fnv1a64(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3))
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3)
+    })
 }

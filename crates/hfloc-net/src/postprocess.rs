@@ -18,7 +18,12 @@ pub struct DetectorConfig {
 
 impl Default for DetectorConfig {
     fn default() -> Self {
-        Self { nms_radius: 4, max_keypoints: 2000, threshold: 0.005, border: 4 }
+        Self {
+            nms_radius: 4,
+            max_keypoints: 2000,
+            threshold: 0.005,
+            border: 4,
+        }
     }
 }
 
@@ -39,9 +44,18 @@ pub struct KeypointDetector {
 const CELL: usize = 8;
 
 impl KeypointDetector {
-    pub fn new(layout: KeypointLayout, height: usize, width: usize, config: DetectorConfig) -> Self {
+    pub fn new(
+        layout: KeypointLayout,
+        height: usize,
+        width: usize,
+        config: DetectorConfig,
+    ) -> Self {
         let n = height * width;
-        let probs = if matches!(layout, KeypointLayout::Cells { .. }) { vec![0.0; n] } else { Vec::new() };
+        let probs = if matches!(layout, KeypointLayout::Cells { .. }) {
+            vec![0.0; n]
+        } else {
+            Vec::new()
+        };
         Self {
             layout,
             height,
@@ -91,7 +105,10 @@ impl KeypointDetector {
             let out = &mut self.row_max[y * w..(y + 1) * w];
             for x in 0..w {
                 let (lo, hi) = (x.saturating_sub(r), (x + r + 1).min(w));
-                out[x] = row[lo..hi].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                out[x] = row[lo..hi]
+                    .iter()
+                    .copied()
+                    .fold(f32::NEG_INFINITY, f32::max);
             }
         }
         for y in 0..h {
@@ -188,7 +205,12 @@ pub fn sample_descriptors(
         let w01 = ax * (1.0 - ay);
         let w10 = (1.0 - ax) * ay;
         let w11 = ax * ay;
-        let (i00, i01, i10, i11) = (y0 * map_w + x0, y0 * map_w + x1, y1 * map_w + x0, y1 * map_w + x1);
+        let (i00, i01, i10, i11) = (
+            y0 * map_w + x0,
+            y0 * map_w + x1,
+            y1 * map_w + x0,
+            y1 * map_w + x1,
+        );
         let start = out.len();
         for c in 0..dim {
             let p = &map[c * plane..(c + 1) * plane];
@@ -216,7 +238,12 @@ mod tests {
 
     #[test]
     fn nms_keeps_only_the_strongest_peak_within_the_radius() {
-        let cfg = DetectorConfig { nms_radius: 4, max_keypoints: 10, threshold: 0.01, border: 0 };
+        let cfg = DetectorConfig {
+            nms_radius: 4,
+            max_keypoints: 10,
+            threshold: 0.01,
+            border: 0,
+        };
         let mut d = KeypointDetector::new(KeypointLayout::Dense, 32, 32, cfg);
         let m = dense(32, 32, &[(10, 10, 0.9), (12, 13, 0.5), (10, 20, 0.7)]);
         let (mut k, mut s) = (Vec::new(), Vec::new());
@@ -227,9 +254,16 @@ mod tests {
 
     #[test]
     fn top_k_keeps_the_strongest_in_descending_order() {
-        let cfg = DetectorConfig { nms_radius: 1, max_keypoints: 3, threshold: 0.0, border: 0 };
+        let cfg = DetectorConfig {
+            nms_radius: 1,
+            max_keypoints: 3,
+            threshold: 0.0,
+            border: 0,
+        };
         let mut d = KeypointDetector::new(KeypointLayout::Dense, 16, 16, cfg);
-        let peaks: Vec<_> = (0..5).map(|i| (3 * i, 3 * i, 0.1 * (i + 1) as f32)).collect();
+        let peaks: Vec<_> = (0..5)
+            .map(|i| (3 * i, 3 * i, 0.1 * (i + 1) as f32))
+            .collect();
         let (mut k, mut s) = (Vec::new(), Vec::new());
         d.detect(&dense(16, 16, &peaks), &mut k, &mut s).unwrap();
         assert_eq!(k.len(), 3);
@@ -244,8 +278,21 @@ mod tests {
         let mut raw = vec![0.0; 65 * plane];
         // Cell (1, 2), channel 8*3+5 → pixel (y = 8+3, x = 16+5); make it dominant.
         raw[(8 * 3 + 5) * plane + (cw + 2)] = 20.0;
-        let cfg = DetectorConfig { nms_radius: 4, max_keypoints: 5, threshold: 0.5, border: 0 };
-        let mut d = KeypointDetector::new(KeypointLayout::Cells { cells_h: ch, cells_w: cw }, 16, 24, cfg);
+        let cfg = DetectorConfig {
+            nms_radius: 4,
+            max_keypoints: 5,
+            threshold: 0.5,
+            border: 0,
+        };
+        let mut d = KeypointDetector::new(
+            KeypointLayout::Cells {
+                cells_h: ch,
+                cells_w: cw,
+            },
+            16,
+            24,
+            cfg,
+        );
         let (mut k, mut s) = (Vec::new(), Vec::new());
         d.detect(&raw, &mut k, &mut s).unwrap();
         assert_eq!(k, vec![[21.0, 11.0]]);
@@ -258,10 +305,16 @@ mod tests {
         let mut raw = vec![0.0; 65 * plane];
         raw[64 * plane..].fill(30.0);
         let mut d = KeypointDetector::new(
-            KeypointLayout::Cells { cells_h: 2, cells_w: 2 },
+            KeypointLayout::Cells {
+                cells_h: 2,
+                cells_w: 2,
+            },
             16,
             16,
-            DetectorConfig { border: 0, ..DetectorConfig::default() },
+            DetectorConfig {
+                border: 0,
+                ..DetectorConfig::default()
+            },
         );
         let (mut k, mut s) = (Vec::new(), Vec::new());
         d.detect(&raw, &mut k, &mut s).unwrap();
@@ -270,10 +323,16 @@ mod tests {
 
     #[test]
     fn border_keypoints_are_dropped() {
-        let cfg = DetectorConfig { nms_radius: 1, max_keypoints: 10, threshold: 0.1, border: 4 };
+        let cfg = DetectorConfig {
+            nms_radius: 1,
+            max_keypoints: 10,
+            threshold: 0.1,
+            border: 4,
+        };
         let mut d = KeypointDetector::new(KeypointLayout::Dense, 16, 16, cfg);
         let (mut k, mut s) = (Vec::new(), Vec::new());
-        d.detect(&dense(16, 16, &[(1, 1, 0.9), (8, 8, 0.8)]), &mut k, &mut s).unwrap();
+        d.detect(&dense(16, 16, &[(1, 1, 0.9), (8, 8, 0.8)]), &mut k, &mut s)
+            .unwrap();
         assert_eq!(k, vec![[8.0, 8.0]]);
     }
 
@@ -285,7 +344,10 @@ mod tests {
         // Model x = 7.5 sits half-way between the centres of map columns 0 and 1.
         sample_descriptors(&map, 2, 2, 2, 8, &[[7.5, 4.0], [3.5, 3.5]], &mut out);
         let h = std::f32::consts::FRAC_1_SQRT_2;
-        assert!((out[0] - h).abs() < 1e-6 && (out[1] - h).abs() < 1e-6, "{out:?}");
+        assert!(
+            (out[0] - h).abs() < 1e-6 && (out[1] - h).abs() < 1e-6,
+            "{out:?}"
+        );
         assert!((out[2] - 1.0).abs() < 1e-6 && out[3].abs() < 1e-6);
     }
 }

@@ -15,10 +15,17 @@ pub struct GrayImage {
 /// Decodes a JPEG or PNG file to grayscale (Rec. 709 luma, as `image` computes it).
 pub fn load_gray(path: &Path) -> Result<GrayImage, NetError> {
     let img = image::open(path)
-        .map_err(|e| NetError::Image { path: path.to_path_buf(), message: e.to_string() })?
+        .map_err(|e| NetError::Image {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?
         .into_luma8();
     let (width, height) = (img.width() as usize, img.height() as usize);
-    Ok(GrayImage { width, height, pixels: img.into_raw() })
+    Ok(GrayImage {
+        width,
+        height,
+        pixels: img.into_raw(),
+    })
 }
 
 /// Separable resampler from a fixed source size to a fixed destination size.
@@ -70,11 +77,17 @@ impl Taps {
                 n += 1;
             }
             if total > 0.0 {
-                w[..n].iter_mut().for_each(|v| *v = (f64::from(*v) / total) as f32);
+                w[..n]
+                    .iter_mut()
+                    .for_each(|v| *v = (f64::from(*v) / total) as f32);
             }
             spans.push((lo, n));
         }
-        Self { spans, weights, max_taps }
+        Self {
+            spans,
+            weights,
+            max_taps,
+        }
     }
 }
 
@@ -95,7 +108,10 @@ impl Resampler {
 
     /// Scale from destination pixel units back to source pixel units, `(sx, sy)`.
     pub fn scale_to_source(&self) -> (f32, f32) {
-        (self.src.0 as f32 / self.dst.0 as f32, self.src.1 as f32 / self.dst.1 as f32)
+        (
+            self.src.0 as f32 / self.dst.0 as f32,
+            self.src.1 as f32 / self.dst.1 as f32,
+        )
     }
 
     /// Resizes 8-bit `src` (row stride `stride` bytes) into `dst` as f32 in `[0, 1]`.
@@ -116,7 +132,12 @@ impl Resampler {
             for (x, o) in out.iter_mut().enumerate() {
                 let (lo, n) = self.cols.spans[x];
                 let w = &self.cols.weights[x * self.cols.max_taps..x * self.cols.max_taps + n];
-                *o = row[lo..lo + n].iter().zip(w).map(|(p, w)| f32::from(*p) * w).sum::<f32>() * (1.0 / 255.0);
+                *o = row[lo..lo + n]
+                    .iter()
+                    .zip(w)
+                    .map(|(p, w)| f32::from(*p) * w)
+                    .sum::<f32>()
+                    * (1.0 / 255.0);
             }
         }
         for y in 0..dh {
@@ -159,7 +180,9 @@ mod tests {
 
     #[test]
     fn downscaling_averages_a_fine_checkerboard_instead_of_aliasing() {
-        let src: Vec<u8> = (0..64 * 64).map(|i| if (i % 64 + i / 64) % 2 == 0 { 255 } else { 0 }).collect();
+        let src: Vec<u8> = (0..64 * 64)
+            .map(|i| if (i % 64 + i / 64) % 2 == 0 { 255 } else { 0 })
+            .collect();
         let mut r = Resampler::new(64, 64, 16, 16);
         let mut dst = vec![0.0; 256];
         r.resample(&src, 64, &mut dst).unwrap();

@@ -27,12 +27,19 @@ fn fixtures() -> tempfile::TempDir {
 }
 
 fn load_error(dir: &Path, name: &str) -> String {
-    let config = ModelConfig { height: 64, width: 96, threads: 1 };
+    let config = ModelConfig {
+        height: 64,
+        width: 96,
+        threads: 1,
+    };
     let path = dir.join(format!("{name}.onnx"));
     let err = Model::load(&path, &config).unwrap_err();
     assert!(matches!(err, NetError::Contract { .. }), "{name}: {err}");
     let message = err.to_string();
-    assert!(message.contains(&*path.to_string_lossy()), "error does not name the file: {message}");
+    assert!(
+        message.contains(&*path.to_string_lossy()),
+        "error does not name the file: {message}"
+    );
     message
 }
 
@@ -40,9 +47,14 @@ fn load_error(dir: &Path, name: &str) -> String {
 fn contract_violations_are_refused_with_the_output_named() {
     let dir = fixtures();
     assert!(load_error(dir.path(), "unknown-output").contains("unexpected output `logits`"));
-    assert!(load_error(dir.path(), "missing-descriptors").contains("`local_descriptors` is missing"));
+    assert!(
+        load_error(dir.path(), "missing-descriptors").contains("`local_descriptors` is missing")
+    );
     let rank = load_error(dir.path(), "global-wrong-rank");
-    assert!(rank.contains("global_descriptor") && rank.contains("expected [1, G]"), "{rank}");
+    assert!(
+        rank.contains("global_descriptor") && rank.contains("expected [1, G]"),
+        "{rank}"
+    );
     assert!(load_error(dir.path(), "wrong-input-name").contains("input is named `data`"));
 }
 
@@ -58,12 +70,24 @@ fn a_file_that_is_not_onnx_is_a_load_error_naming_it() {
 
 #[test]
 fn a_missing_model_file_is_a_load_error_naming_it() {
-    let err = Model::load(Path::new("/nonexistent/model.onnx"), &ModelConfig::default()).unwrap_err();
+    let err = Model::load(
+        Path::new("/nonexistent/model.onnx"),
+        &ModelConfig::default(),
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("/nonexistent/model.onnx"), "{err}");
 }
 
 #[test]
 fn input_sizes_not_divisible_by_eight_are_refused() {
-    let err = Model::load(Path::new("any.onnx"), &ModelConfig { height: 100, width: 64, threads: 1 }).unwrap_err();
+    let err = Model::load(
+        Path::new("any.onnx"),
+        &ModelConfig {
+            height: 100,
+            width: 64,
+            threads: 1,
+        },
+    )
+    .unwrap_err();
     assert!(matches!(err, NetError::Config(_)));
 }

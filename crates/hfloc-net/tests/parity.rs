@@ -19,13 +19,20 @@ fn python() -> PathBuf {
 
 fn test_model(name: &str) -> PathBuf {
     let path = root().join("build/models/test").join(name);
-    assert!(path.is_file(), "{} is missing: run `bash tools/setup.sh` first", path.display());
+    assert!(
+        path.is_file(),
+        "{} is missing: run `bash tools/setup.sh` first",
+        path.display()
+    );
     path
 }
 
 fn read_f32(path: &Path) -> Vec<f32> {
     let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
 
 /// Cosine similarity of the two maps' `[1, D, h, w]` descriptor columns, worst and mean.
@@ -59,12 +66,16 @@ fn cosine(a: &[f32], b: &[f32]) -> f32 {
 fn max_probability_difference(a: &[f32], b: &[f32]) -> f32 {
     let plane = a.len() / 65;
     let probs = |m: &[f32], i: usize| {
-        let mx = (0..65).map(|c| m[c * plane + i]).fold(f32::NEG_INFINITY, f32::max);
+        let mx = (0..65)
+            .map(|c| m[c * plane + i])
+            .fold(f32::NEG_INFINITY, f32::max);
         let e: Vec<f32> = (0..65).map(|c| (m[c * plane + i] - mx).exp()).collect();
         let s: f32 = e.iter().sum();
         e.into_iter().map(move |v| v / s)
     };
-    (0..plane).flat_map(|i| probs(a, i).zip(probs(b, i)).map(|(x, y)| (x - y).abs())).fold(0.0, f32::max)
+    (0..plane)
+        .flat_map(|i| probs(a, i).zip(probs(b, i)).map(|(x, y)| (x - y).abs()))
+        .fold(0.0, f32::max)
 }
 
 struct Agreement {
@@ -76,16 +87,31 @@ struct Agreement {
 
 fn compare_with_onnxruntime(model_file: &str) -> Agreement {
     let path = test_model(model_file);
-    let (height, width) = declared_input_size(&path).unwrap().expect("test models declare their input size");
-    let mut model = Model::load(&path, &ModelConfig { height, width, threads: 1 }).unwrap();
+    let (height, width) = declared_input_size(&path)
+        .unwrap()
+        .expect("test models declare their input size");
+    let mut model = Model::load(
+        &path,
+        &ModelConfig {
+            height,
+            width,
+            threads: 1,
+        },
+    )
+    .unwrap();
 
     let image = load_gray(&root().join("maps/fountain-P11/images/0000.jpg")).unwrap();
     let mut resampler = Resampler::new(image.width, image.height, width, height);
-    model.with_input(|input| resampler.resample(&image.pixels, image.width, input)).unwrap().unwrap();
+    model
+        .with_input(|input| resampler.resample(&image.pixels, image.width, input))
+        .unwrap()
+        .unwrap();
 
     let dir = tempfile::tempdir().unwrap();
     let input_path = dir.path().join("input.f32");
-    let bytes: Vec<u8> = model.with_input(|input| input.iter().flat_map(|v| v.to_le_bytes()).collect()).unwrap();
+    let bytes: Vec<u8> = model
+        .with_input(|input| input.iter().flat_map(|v| v.to_le_bytes()).collect())
+        .unwrap();
     std::fs::write(&input_path, bytes).unwrap();
     let status = Command::new(python())
         .arg(root().join("tools/model/ort_run.py"))
@@ -109,7 +135,10 @@ fn compare_with_onnxruntime(model_file: &str) -> Agreement {
     let ort = |name: &str| read_f32(&dir.path().join(format!("{name}.f32")));
     let (worst, mean) = column_cosines(outputs.slice(li).unwrap(), &ort("local_descriptors"), dim);
     let agreement = Agreement {
-        keypoint_probability_max_diff: max_probability_difference(outputs.slice(ki).unwrap(), &ort("keypoint_scores")),
+        keypoint_probability_max_diff: max_probability_difference(
+            outputs.slice(ki).unwrap(),
+            &ort("keypoint_scores"),
+        ),
         local_worst_cosine: worst,
         local_mean_cosine: mean,
         global_cosine: cosine(outputs.slice(gi).unwrap(), &ort("global_descriptor")),
@@ -147,12 +176,25 @@ fn int8_model_agrees_with_onnxruntime_within_quantisation_tolerance() {
 fn hfnet_runs_at_an_input_size_other_than_the_declared_one() {
     for file in ["hfnet-test-fp32.onnx", "hfnet-test-int8.onnx"] {
         let path = test_model(file);
-        let (height, width) = declared_input_size(&path).unwrap().expect("test models declare their input size");
+        let (height, width) = declared_input_size(&path)
+            .unwrap()
+            .expect("test models declare their input size");
         let (height, width) = (height / 2, width / 2);
-        let mut model = Model::load(&path, &ModelConfig { height, width, threads: 1 }).unwrap();
+        let mut model = Model::load(
+            &path,
+            &ModelConfig {
+                height,
+                width,
+                threads: 1,
+            },
+        )
+        .unwrap();
         let image = load_gray(&root().join("maps/fountain-P11/images/0000.jpg")).unwrap();
         let mut resampler = Resampler::new(image.width, image.height, width, height);
-        model.with_input(|input| resampler.resample(&image.pixels, image.width, input)).unwrap().unwrap();
+        model
+            .with_input(|input| resampler.resample(&image.pixels, image.width, input))
+            .unwrap()
+            .unwrap();
         let layout = model.layout().clone();
         assert_eq!((layout.height, layout.width), (height, width), "{file}");
         let outputs = model.run().unwrap();
@@ -164,8 +206,16 @@ fn hfnet_runs_at_an_input_size_other_than_the_declared_one() {
         assert_eq!(outputs.slice(ki).unwrap().len(), 65 * cells, "{file}");
         let local = outputs.slice(li).unwrap();
         assert_eq!(local.len(), dim * cells, "{file}");
-        let column_norm = |i: usize| (0..dim).map(|c| local[c * cells + i].powi(2)).sum::<f32>().sqrt();
-        assert!((column_norm(0) - 1.0).abs() < 1e-2 && (column_norm(cells - 1) - 1.0).abs() < 1e-2, "{file}");
+        let column_norm = |i: usize| {
+            (0..dim)
+                .map(|c| local[c * cells + i].powi(2))
+                .sum::<f32>()
+                .sqrt()
+        };
+        assert!(
+            (column_norm(0) - 1.0).abs() < 1e-2 && (column_norm(cells - 1) - 1.0).abs() < 1e-2,
+            "{file}"
+        );
         let global = outputs.slice(gi).unwrap();
         assert_eq!(global.len(), global_dim, "{file}");
         let norm = global.iter().map(|v| v * v).sum::<f32>().sqrt();
@@ -180,10 +230,25 @@ fn hfnet_runs_at_an_input_size_other_than_the_declared_one() {
 fn loading_a_model_keeps_tracts_amx_int8_kernel_out_of_the_pool() {
     use tract_linalg::isa::{Isa, native};
     let path = test_model("hfnet-test-int8.onnx");
-    Model::load(&path, &ModelConfig { height: 64, width: 64, threads: 1 }).unwrap();
+    Model::load(
+        &path,
+        &ModelConfig {
+            height: 64,
+            width: 64,
+            threads: 1,
+        },
+    )
+    .unwrap();
     if std::env::var_os("TRACT_CPU_ISA").is_some() {
         return; // a deployer's own edit takes precedence, by design
     }
-    assert_eq!(tract_linalg::knobs::TRACT_CPU_ISA.get().as_deref(), Some(hfloc_net::EXCLUDED_TRACT_KERNELS));
-    assert!(!native().has(Isa::X86_64AmxInt8), "tract still offers amx-int8: {:?}", native());
+    assert_eq!(
+        tract_linalg::knobs::TRACT_CPU_ISA.get().as_deref(),
+        Some(hfloc_net::EXCLUDED_TRACT_KERNELS)
+    );
+    assert!(
+        !native().has(Isa::X86_64AmxInt8),
+        "tract still offers amx-int8: {:?}",
+        native()
+    );
 }

@@ -11,7 +11,7 @@ use std::time::Instant;
 use half::f16;
 use hfloc_core::camera::Camera;
 use hfloc_core::covis::{CovisClusterer, Place};
-use hfloc_core::matching::{DbDescriptors, DEFAULT_TILE_ROWS, LandmarkMatcher, MatchBuffer};
+use hfloc_core::matching::{DEFAULT_TILE_ROWS, DbDescriptors, LandmarkMatcher, MatchBuffer};
 use hfloc_core::pose::Pose;
 use hfloc_core::ransac::{PnpRansac, PnpRansacConfig};
 use hfloc_core::retrieval::{MAX_PRIORS, Pca, Prior, top_k};
@@ -38,7 +38,11 @@ impl Default for LocalizerConfig {
         Self {
             num_priors: 10,
             ratio: 0.9,
-            ransac: PnpRansacConfig { reprojection_threshold_px: 12.0, min_inliers: 12, ..PnpRansacConfig::default() },
+            ransac: PnpRansacConfig {
+                reprojection_threshold_px: 12.0,
+                min_inliers: 12,
+                ..PnpRansacConfig::default()
+            },
             max_places: MAX_PRIORS,
             temporal_prior: false,
         }
@@ -56,7 +60,10 @@ pub enum LocalizeError {
     #[error("invalid localizer configuration: {0}")]
     Config(String),
     #[error("{stage}: {message}")]
-    Stage { stage: &'static str, message: String },
+    Stage {
+        stage: &'static str,
+        message: String,
+    },
 }
 
 fn stage(stage: &'static str) -> impl Fn(String) -> LocalizeError {
@@ -164,18 +171,30 @@ pub struct Localizer<'m> {
 
 impl std::fmt::Debug for Localizer<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Localizer").field("config", &self.config).finish_non_exhaustive()
+        f.debug_struct("Localizer")
+            .field("config", &self.config)
+            .finish_non_exhaustive()
     }
 }
 
 impl<'m> Localizer<'m> {
     /// Checks that `extractor` fits `map` and sizes every workspace.
-    pub fn new(map: MapView<'m>, extractor: FeatureExtractor, config: LocalizerConfig) -> Result<Self, LocalizeError> {
+    pub fn new(
+        map: MapView<'m>,
+        extractor: FeatureExtractor,
+        config: LocalizerConfig,
+    ) -> Result<Self, LocalizeError> {
         if config.num_priors == 0 || config.num_priors > MAX_PRIORS {
-            return Err(LocalizeError::Config(format!("num_priors {} must be in 1..={MAX_PRIORS}", config.num_priors)));
+            return Err(LocalizeError::Config(format!(
+                "num_priors {} must be in 1..={MAX_PRIORS}",
+                config.num_priors
+            )));
         }
         if !(config.ratio > 0.0 && config.ratio <= 1.0) {
-            return Err(LocalizeError::Config(format!("ratio {} must be in (0, 1]", config.ratio)));
+            return Err(LocalizeError::Config(format!(
+                "ratio {} must be in (0, 1]",
+                config.ratio
+            )));
         }
         let dim = extractor.dim();
         if dim != map.local_desc_dim() {
@@ -186,7 +205,9 @@ impl<'m> Localizer<'m> {
         }
         let global_dim = extractor.global_dim();
         if global_dim == 0 {
-            return Err(LocalizeError::Mismatch("the model set has no global descriptor for retrieval".into()));
+            return Err(LocalizeError::Mismatch(
+                "the model set has no global descriptor for retrieval".into(),
+            ));
         }
         if global_dim != map.pca_mean().len() {
             return Err(LocalizeError::Mismatch(format!(
@@ -196,7 +217,12 @@ impl<'m> Localizer<'m> {
         }
         let layout = extractor.local_layout();
         let params = map.params();
-        if (layout.width, layout.height) != (params.input_width() as usize, params.input_height() as usize) {
+        if (layout.width, layout.height)
+            != (
+                params.input_width() as usize,
+                params.input_height() as usize,
+            )
+        {
             return Err(LocalizeError::Mismatch(format!(
                 "model runs at {}x{}, the map was built at {}x{}",
                 layout.width,
@@ -206,16 +232,22 @@ impl<'m> Localizer<'m> {
             )));
         }
         // The largest place: the `num_priors` images with the most observations together.
-        let mut per_image: Vec<usize> =
-            (0..map.n_images()).map(|i| map.image_points(i).map_or(0, <[u32]>::len)).collect();
+        let mut per_image: Vec<usize> = (0..map.n_images())
+            .map(|i| map.image_points(i).map_or(0, <[u32]>::len))
+            .collect();
         per_image.sort_unstable_by(|a, b| b.cmp(a));
-        let max_place_obs: usize = per_image.iter().take(config.num_priors).sum::<usize>().max(1);
+        let max_place_obs: usize = per_image
+            .iter()
+            .take(config.num_priors)
+            .sum::<usize>()
+            .max(1);
         let max_keypoints = extractor.max_keypoints();
         let (place_f16, place_i8) = match map.descriptor_encoding() {
             DescriptorEncoding::F16 => (vec![f16::ZERO; max_place_obs * dim], Vec::new()),
             DescriptorEncoding::I8 => (Vec::new(), vec![0i8; max_place_obs * dim]),
         };
-        let ransac = PnpRansac::new(max_keypoints, config.ransac).map_err(|e| LocalizeError::Config(e.to_string()))?;
+        let ransac = PnpRansac::new(max_keypoints, config.ransac)
+            .map_err(|e| LocalizeError::Config(e.to_string()))?;
         let matcher = LandmarkMatcher::new(max_keypoints, dim, DEFAULT_TILE_ROWS)
             .map_err(|e| LocalizeError::Config(e.to_string()))?;
         Ok(Self {
@@ -277,7 +309,8 @@ impl<'m> Localizer<'m> {
         }
         let mut timings = StageTimings::default();
         let t = Instant::now();
-        self.extractor.extract(pixels, width, height, stride, &mut self.features)?;
+        self.extractor
+            .extract(pixels, width, height, stride, &mut self.features)?;
         timings.features_ms = ms(t);
 
         let mut result = Localization {
@@ -337,8 +370,12 @@ impl<'m> Localizer<'m> {
         }
         self.last_place = None;
         if let Some(best) = result.best_prior {
-            let image = self.map.image(best as usize).ok_or_else(|| stage("coarse pose")(format!("no image {best}")))?;
-            result.pose = Pose::from_colmap(image.qvec(), image.tvec()).map_err(|e| stage("coarse pose")(e.to_string()))?;
+            let image = self
+                .map
+                .image(best as usize)
+                .ok_or_else(|| stage("coarse pose")(format!("no image {best}")))?;
+            result.pose = Pose::from_colmap(image.qvec(), image.tvec())
+                .map_err(|e| stage("coarse pose")(e.to_string()))?;
             result.status = LocalizeStatus::CoarseOnly;
         }
         Ok(result)
@@ -347,24 +384,45 @@ impl<'m> Localizer<'m> {
     /// The 2D-3D correspondences of the last place tried, with RANSAC's inlier flags.
     pub fn correspondences(&self) -> impl Iterator<Item = Correspondence> + '_ {
         let inliers = self.ransac.inliers();
-        self.matches.as_slice().iter().take(self.last_correspondences).enumerate().map(move |(i, m)| Correspondence {
-            keypoint: self.features.keypoints[m.query as usize],
-            point: m.point,
-            observation: self.place_rows.get(m.db_row as usize).copied().unwrap_or(u32::MAX),
-            inlier: inliers.get(i).copied().unwrap_or(false),
-        })
+        self.matches
+            .as_slice()
+            .iter()
+            .take(self.last_correspondences)
+            .enumerate()
+            .map(move |(i, m)| Correspondence {
+                keypoint: self.features.keypoints[m.query as usize],
+                point: m.point,
+                observation: self
+                    .place_rows
+                    .get(m.db_row as usize)
+                    .copied()
+                    .unwrap_or(u32::MAX),
+                inlier: inliers.get(i).copied().unwrap_or(false),
+            })
     }
 
     /// PCA-projects the query's global descriptor and keeps the top `num_priors` references.
     fn retrieve(&mut self) -> Result<(), LocalizeError> {
-        let pca = Pca::new(self.map.pca_mean(), self.map.pca_basis()).map_err(|e| stage("global")(e.to_string()))?;
-        pca.project(&self.features.global, &mut self.reduced).map_err(|e| stage("global")(e.to_string()))?;
-        top_k(&self.reduced, DbDescriptors::F16(self.map.global_descriptors()), self.config.num_priors, &mut self.priors)
-            .map_err(|e| stage("global")(e.to_string()))
+        let pca = Pca::new(self.map.pca_mean(), self.map.pca_basis())
+            .map_err(|e| stage("global")(e.to_string()))?;
+        pca.project(&self.features.global, &mut self.reduced)
+            .map_err(|e| stage("global")(e.to_string()))?;
+        top_k(
+            &self.reduced,
+            DbDescriptors::F16(self.map.global_descriptors()),
+            self.config.num_priors,
+            &mut self.priors,
+        )
+        .map_err(|e| stage("global")(e.to_string()))
     }
 
     /// Matches the frame against one place and runs PnP; true when the pose is accepted.
-    fn try_place(&mut self, place: &Place, camera: &Camera, result: &mut Localization) -> Result<bool, LocalizeError> {
+    fn try_place(
+        &mut self,
+        place: &Place,
+        camera: &Camera,
+        result: &mut Localization,
+    ) -> Result<bool, LocalizeError> {
         let t = Instant::now();
         let (rows, truncated) = self.gather_place(place);
         result.truncated |= truncated;
@@ -372,11 +430,20 @@ impl<'m> Localizer<'m> {
         let dim = self.map.local_desc_dim();
         let db = match self.map.descriptor_encoding() {
             DescriptorEncoding::F16 => DbDescriptors::F16(&self.place_f16[..rows * dim]),
-            DescriptorEncoding::I8 => DbDescriptors::I8 { data: &self.place_i8[..rows * dim], scale: self.i8_scale() },
+            DescriptorEncoding::I8 => DbDescriptors::I8 {
+                data: &self.place_i8[..rows * dim],
+                scale: self.i8_scale(),
+            },
         };
         let stats = self
             .matcher
-            .match_landmark_aware(&self.features.descriptors, db, &self.place_points[..rows], self.config.ratio, &mut self.matches)
+            .match_landmark_aware(
+                &self.features.descriptors,
+                db,
+                &self.place_points[..rows],
+                self.config.ratio,
+                &mut self.matches,
+            )
             .map_err(|e| stage("matching")(e.to_string()))?;
         result.truncated |= stats.truncated > 0;
         result.matches = self.matches.len();
@@ -384,14 +451,17 @@ impl<'m> Localizer<'m> {
         self.points_3d.clear();
         let xyz = self.map.points_xyz();
         for m in self.matches.as_slice() {
-            self.keypoints_2d.push(self.features.keypoints[m.query as usize]);
+            self.keypoints_2d
+                .push(self.features.keypoints[m.query as usize]);
             self.points_3d.push(xyz[m.point as usize]);
         }
         self.last_correspondences = self.matches.len();
         result.timings.matching_ms += ms(t);
 
         let t = Instant::now();
-        let estimate = self.ransac.estimate(camera, &self.keypoints_2d, &self.points_3d);
+        let estimate = self
+            .ransac
+            .estimate(camera, &self.keypoints_2d, &self.points_3d);
         result.timings.pnp_ms += ms(t);
         let Ok(estimate) = estimate else {
             return Ok(false);
@@ -418,7 +488,9 @@ impl<'m> Localizer<'m> {
         let mut rows = 0;
         let mut truncated = false;
         for &frame in &place.frames {
-            let Some(obs) = self.map.image_observations(frame as usize) else { continue };
+            let Some(obs) = self.map.image_observations(frame as usize) else {
+                continue;
+            };
             let n = obs.len();
             if rows + n > capacity {
                 truncated = true;
@@ -429,8 +501,12 @@ impl<'m> Localizer<'m> {
                 *row = obs.first + k as u32;
             }
             match obs.desc {
-                DescriptorRows::F16(d) => self.place_f16[rows * dim..(rows + n) * dim].copy_from_slice(d),
-                DescriptorRows::I8 { data, .. } => self.place_i8[rows * dim..(rows + n) * dim].copy_from_slice(data),
+                DescriptorRows::F16(d) => {
+                    self.place_f16[rows * dim..(rows + n) * dim].copy_from_slice(d)
+                }
+                DescriptorRows::I8 { data, .. } => {
+                    self.place_i8[rows * dim..(rows + n) * dim].copy_from_slice(data)
+                }
             }
             rows += n;
         }
@@ -446,7 +522,9 @@ impl<'m> Localizer<'m> {
             if !inlier {
                 continue;
             }
-            let Some(image) = self.image_of_row(self.place_rows[m.db_row as usize]) else { continue };
+            let Some(image) = self.image_of_row(self.place_rows[m.db_row as usize]) else {
+                continue;
+            };
             let votes = &mut self.reference_votes[image as usize];
             *votes += 1;
             touched += 1;

@@ -17,7 +17,11 @@ pub struct LocalizingProcessor<'m> {
 impl<'m> LocalizingProcessor<'m> {
     /// `camera` must have the loop's frame size.
     pub fn new(localizer: Localizer<'m>, camera: Camera) -> Self {
-        Self { localizer, camera, errors: 0 }
+        Self {
+            localizer,
+            camera,
+            errors: 0,
+        }
     }
 
     /// Frames whose localization failed with an error (logged), not just without a pose.

@@ -11,7 +11,10 @@ use hfloc_core::camera::Camera;
 use hfloc_map::map::{BuildParams, MapCamera, MapData, MapImage, ObsDescriptors};
 use hfloc_map::{Map, write_map};
 use hfloc_net::arena::{self, FrameArena};
-use hfloc_net::{DetectorConfig, FeatureExtractor, GrayImage, ModelConfig, ModelSet, declared_input_size, load_gray};
+use hfloc_net::{
+    DetectorConfig, FeatureExtractor, GrayImage, ModelConfig, ModelSet, declared_input_size,
+    load_gray,
+};
 use hfloc_runtime::localizer::{Localizer, LocalizerConfig};
 
 #[global_allocator]
@@ -80,15 +83,24 @@ fn synthetic_map(width: u32, height: u32, dim: usize, global_dim: usize) -> MapD
             reduced_global_dim: k as u32,
             tool_version: "test".into(),
         },
-        cameras: vec![MapCamera { model: "PINHOLE".into(), width: 1024, height: 683, params: vec![920.0, 920.0, 512.0, 341.5] }],
+        cameras: vec![MapCamera {
+            model: "PINHOLE".into(),
+            width: 1024,
+            height: 683,
+            params: vec![920.0, 920.0, 512.0, 341.5],
+        }],
         images,
         pca_mean: vec![0.0; global_dim],
         pca_basis: basis,
         global_descriptors: globals.into_iter().map(f16::from_f32).collect(),
-        points_xyz: (0..n_points).map(|p| [p as f32 * 0.01, (p % 7) as f32, 10.0]).collect(),
+        points_xyz: (0..n_points)
+            .map(|p| [p as f32 * 0.01, (p % 7) as f32, 10.0])
+            .collect(),
         point_image_offsets: offsets,
         point_image_indices: indices,
-        obs_xy: (0..obs_point.len()).map(|j| [(j % 1000) as f32, (j % 600) as f32]).collect(),
+        obs_xy: (0..obs_point.len())
+            .map(|j| [(j % 1000) as f32, (j % 600) as f32])
+            .collect(),
         obs_point,
         obs_desc: ObsDescriptors::F16(desc.into_iter().map(f16::from_f32).collect()),
     }
@@ -98,29 +110,64 @@ fn synthetic_map(width: u32, height: u32, dim: usize, global_dim: usize) -> MapD
 fn localize_after_warm_up_makes_no_system_allocations() {
     assert!(arena::reserve(512 << 20), "cannot reserve the frame arena");
     let model_path = root().join("build/models/test/hfnet-test-fp32.onnx");
-    assert!(model_path.is_file(), "{} is missing: run `bash tools/setup.sh` first", model_path.display());
+    assert!(
+        model_path.is_file(),
+        "{} is missing: run `bash tools/setup.sh` first",
+        model_path.display()
+    );
     let (height, width) = declared_input_size(&model_path).unwrap().unwrap();
-    let models = ModelSet::load(&model_path, &ModelConfig { height, width, threads: 1 }, None).unwrap();
+    let models = ModelSet::load(
+        &model_path,
+        &ModelConfig {
+            height,
+            width,
+            threads: 1,
+        },
+        None,
+    )
+    .unwrap();
     let extractor = FeatureExtractor::new(models, DetectorConfig::default()).unwrap();
     let (dim, global_dim) = (extractor.dim(), extractor.global_dim());
 
     let dir = tempfile::tempdir().unwrap();
     let map_path = dir.path().join("synthetic.hfmap");
-    write_map(&map_path, &synthetic_map(width as u32, height as u32, dim, global_dim)).unwrap();
+    write_map(
+        &map_path,
+        &synthetic_map(width as u32, height as u32, dim, global_dim),
+    )
+    .unwrap();
     let map = Map::open(&map_path).unwrap();
     let mut localizer = Localizer::new(map.view(), extractor, LocalizerConfig::default()).unwrap();
 
     let images_dir = root().join("maps/fountain-P11/images");
-    let frames: Vec<GrayImage> =
-        (0..11).map(|i| load_gray(&images_dir.join(format!("{i:04}.jpg"))).unwrap()).collect();
-    let camera = Camera::from_colmap("PINHOLE", 1024, 683, &[919.83, 921.84, 506.56, 335.43]).unwrap();
+    let frames: Vec<GrayImage> = (0..11)
+        .map(|i| load_gray(&images_dir.join(format!("{i:04}.jpg"))).unwrap())
+        .collect();
+    let camera =
+        Camera::from_colmap("PINHOLE", 1024, 683, &[919.83, 921.84, 506.56, 335.43]).unwrap();
 
     for frame in frames.iter().take(2) {
-        localizer.localize(&frame.pixels, frame.width, frame.height, frame.width, &camera).unwrap();
+        localizer
+            .localize(
+                &frame.pixels,
+                frame.width,
+                frame.height,
+                frame.width,
+                &camera,
+            )
+            .unwrap();
     }
     let before = arena::thread_stats();
     for frame in frames.iter().cycle().take(20) {
-        let result = localizer.localize(&frame.pixels, frame.width, frame.height, frame.width, &camera).unwrap();
+        let result = localizer
+            .localize(
+                &frame.pixels,
+                frame.width,
+                frame.height,
+                frame.width,
+                &camera,
+            )
+            .unwrap();
         assert!(result.keypoints > 0 && result.places_tried > 0);
     }
     let after = arena::thread_stats();
@@ -131,7 +178,13 @@ fn localize_after_warm_up_makes_no_system_allocations() {
         after.overflows - before.overflows,
         arena::high_water_bytes() >> 20
     );
-    assert_eq!(after.system_calls, before.system_calls, "the hot path reached the system allocator");
+    assert_eq!(
+        after.system_calls, before.system_calls,
+        "the hot path reached the system allocator"
+    );
     assert_eq!(after.overflows, before.overflows);
-    assert!(after.arena_allocations > before.arena_allocations, "inference did not run through the arena");
+    assert!(
+        after.arena_allocations > before.arena_allocations,
+        "inference did not run through the arena"
+    );
 }

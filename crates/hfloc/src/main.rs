@@ -11,7 +11,11 @@ use hfloc_net::{DetectorConfig, FeatureExtractor, ModelConfig, ModelSet, load_gr
 use hfloc_runtime::localizer::{LocalizeStatus, Localizer, LocalizerConfig, StageTimings};
 
 #[derive(Debug, Parser)]
-#[command(name = "hfloc", version, about = "Hierarchical 6-DoF localization against a prebuilt map, on the device")]
+#[command(
+    name = "hfloc",
+    version,
+    about = "Hierarchical 6-DoF localization against a prebuilt map, on the device"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -87,8 +91,16 @@ impl ModelArgs {
 
     /// Both models of a set run at the same input size (the map records one).
     fn extractor_at(&self, width: usize, height: usize) -> Result<FeatureExtractor> {
-        let config = ModelConfig { height, width, threads: self.threads };
-        let models = ModelSet::load(&self.model, &config, self.global_model.as_deref().map(|p| (p, &config)))?;
+        let config = ModelConfig {
+            height,
+            width,
+            threads: self.threads,
+        };
+        let models = ModelSet::load(
+            &self.model,
+            &config,
+            self.global_model.as_deref().map(|p| (p, &config)),
+        )?;
         let detector = DetectorConfig {
             nms_radius: self.nms_radius,
             max_keypoints: self.max_keypoints,
@@ -177,7 +189,8 @@ fn run(args: &RunArgs) -> Result<()> {
     }
 
     let map_path = plan.config.map.path.clone();
-    let map_file = Map::open(&map_path).with_context(|| format!("opening map {}", map_path.display()))?;
+    let map_file =
+        Map::open(&map_path).with_context(|| format!("opening map {}", map_path.display()))?;
     let map = map_file.view();
     let params = map.params();
     let (width, height) = (params.input_width(), params.input_height());
@@ -191,11 +204,23 @@ fn run(args: &RunArgs) -> Result<()> {
             map_path.display()
         );
     }
-    let net_config = ModelConfig { height: height as usize, width: width as usize, threads: plan.config.runtime.threads };
-    let models = ModelSet::load(&model.path, &net_config, model.global_path.as_deref().map(|p| (p, &net_config)))?;
+    let net_config = ModelConfig {
+        height: height as usize,
+        width: width as usize,
+        threads: plan.config.runtime.threads,
+    };
+    let models = ModelSet::load(
+        &model.path,
+        &net_config,
+        model.global_path.as_deref().map(|p| (p, &net_config)),
+    )?;
     let extractor = FeatureExtractor::new(models, DetectorConfig::default())?;
-    let localizer_config = LocalizerConfig { temporal_prior: true, ..LocalizerConfig::default() };
-    let localizer = Localizer::new(map, extractor, localizer_config).with_context(|| format!("map {}", map_path.display()))?;
+    let localizer_config = LocalizerConfig {
+        temporal_prior: true,
+        ..LocalizerConfig::default()
+    };
+    let localizer = Localizer::new(map, extractor, localizer_config)
+        .with_context(|| format!("map {}", map_path.display()))?;
 
     let i = &plan.intrinsics;
     let camera = Camera::from_colmap(&i.model, i.width, i.height, &i.params)
@@ -205,8 +230,14 @@ fn run(args: &RunArgs) -> Result<()> {
 
     let stop = Arc::new(AtomicBool::new(false));
     hfloc_camera::install_stop_signals(&stop)?;
-    let report =
-        hfloc_camera::run_loop(&plan.loop_config, &mut plan.source, &mut processor, &mut plan.sink, &stop, plan.max_frames)?;
+    let report = hfloc_camera::run_loop(
+        &plan.loop_config,
+        &mut plan.source,
+        &mut processor,
+        &mut plan.sink,
+        &stop,
+        plan.max_frames,
+    )?;
     log::info!(
         "{:?} after {} frames in {:.1} s: {:.1} Hz achieved, {} localized ({} via the temporal prior), {} dropped, {} skipped, latency p50 {} us p99 {} us",
         report.end,
@@ -231,10 +262,18 @@ fn run(args: &RunArgs) -> Result<()> {
 fn query_camera(path: &std::path::Path, id: Option<u32>) -> Result<Camera> {
     let cameras = colmap::read_cameras_txt(path)?;
     let camera = match (id, cameras.len()) {
-        (Some(id), _) => cameras.get(&id).with_context(|| format!("{}: no camera with id {id}", path.display()))?,
-        (None, 1) => cameras.values().next().with_context(|| format!("{}: no camera", path.display()))?,
+        (Some(id), _) => cameras
+            .get(&id)
+            .with_context(|| format!("{}: no camera with id {id}", path.display()))?,
+        (None, 1) => cameras
+            .values()
+            .next()
+            .with_context(|| format!("{}: no camera", path.display()))?,
         (None, 0) => bail!("{}: lists no camera", path.display()),
-        (None, n) => bail!("{}: lists {n} cameras; choose one with --camera-id", path.display()),
+        (None, n) => bail!(
+            "{}: lists {n} cameras; choose one with --camera-id",
+            path.display()
+        ),
     };
     Camera::from_colmap(&camera.model, camera.width, camera.height, &camera.params)
         .with_context(|| format!("{}: camera {}", path.display(), camera.id))
@@ -245,7 +284,9 @@ fn image_names(args: &LocalizeArgs) -> Result<Vec<String>> {
         return Ok(colmap::read_name_list(list)?);
     }
     let mut names = Vec::new();
-    for entry in std::fs::read_dir(&args.images).with_context(|| format!("reading {}", args.images.display()))? {
+    for entry in std::fs::read_dir(&args.images)
+        .with_context(|| format!("reading {}", args.images.display()))?
+    {
         let entry = entry?;
         let name = entry.file_name().to_string_lossy().into_owned();
         let lower = name.to_ascii_lowercase();
@@ -258,10 +299,14 @@ fn image_names(args: &LocalizeArgs) -> Result<Vec<String>> {
 }
 
 fn localize(args: &LocalizeArgs) -> Result<()> {
-    let map_file = Map::open(&args.map).with_context(|| format!("opening map {}", args.map.display()))?;
+    let map_file =
+        Map::open(&args.map).with_context(|| format!("opening map {}", args.map.display()))?;
     let map = map_file.view();
     let params = map.params();
-    let extractor = args.model.extractor_at(params.input_width() as usize, params.input_height() as usize)?;
+    let extractor = args.model.extractor_at(
+        params.input_width() as usize,
+        params.input_height() as usize,
+    )?;
     let config = LocalizerConfig {
         num_priors: args.num_priors,
         ransac: hfloc_core::ransac::PnpRansacConfig {
@@ -271,7 +316,8 @@ fn localize(args: &LocalizeArgs) -> Result<()> {
         },
         ..LocalizerConfig::default()
     };
-    let mut localizer = Localizer::new(map, extractor, config).with_context(|| format!("map {}", args.map.display()))?;
+    let mut localizer = Localizer::new(map, extractor, config)
+        .with_context(|| format!("map {}", args.map.display()))?;
     let camera = query_camera(&args.camera, args.camera_id)?;
     let names = image_names(args)?;
     let mut lines = String::new();
@@ -284,7 +330,13 @@ fn localize(args: &LocalizeArgs) -> Result<()> {
         }
         let image = load_gray(&path)?;
         let result = localizer
-            .localize(&image.pixels, image.width, image.height, image.width, &camera)
+            .localize(
+                &image.pixels,
+                image.width,
+                image.height,
+                image.width,
+                &camera,
+            )
             .with_context(|| format!("localizing {}", path.display()))?;
         log::info!(
             "{name}: {} with {} inliers of {} matches (place {}, {} tried), {:.0} ms",
@@ -307,7 +359,11 @@ fn localize(args: &LocalizeArgs) -> Result<()> {
     }
     write_atomically(&args.out, lines.as_bytes())?;
     eprint!("{}", timing_table(&timings));
-    eprintln!("{localized} of {} images localized; poses in {}", names.len(), args.out.display());
+    eprintln!(
+        "{localized} of {} images localized; poses in {}",
+        names.len(),
+        args.out.display()
+    );
     Ok(())
 }
 
@@ -332,13 +388,24 @@ fn timing_table(timings: &[StageTimings]) -> String {
 /// Temporary file beside the target, fsync, rename: a crash never leaves a partial file.
 fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
-    let file_name = path.file_name().with_context(|| format!("{} has no file name", path.display()))?;
-    let tmp = dir.join(format!(".{}.tmp.{}", file_name.to_string_lossy(), std::process::id()));
-    let mut file = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    let file_name = path
+        .file_name()
+        .with_context(|| format!("{} has no file name", path.display()))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp.{}",
+        file_name.to_string_lossy(),
+        std::process::id()
+    ));
+    let mut file =
+        std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     file.write_all(bytes)?;
     file.sync_all()?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     Ok(())
 }
 
@@ -348,7 +415,15 @@ fn features(args: &FeaturesArgs) -> Result<()> {
     let mut features = extractor.new_features();
     println!(
         "{:<28} {:>9} {:>5} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9}",
-        "image", "keypoints", "dim", "global", "prep_ms", "local_ms", "global_ms", "post_ms", "total_ms"
+        "image",
+        "keypoints",
+        "dim",
+        "global",
+        "prep_ms",
+        "local_ms",
+        "global_ms",
+        "post_ms",
+        "total_ms"
     );
     let mut totals = Vec::with_capacity(args.images.len());
     for path in &args.images {
@@ -356,7 +431,13 @@ fn features(args: &FeaturesArgs) -> Result<()> {
         let mut runs = Vec::with_capacity(args.repeat.max(1));
         for _ in 0..args.repeat.max(1) {
             extractor
-                .extract(&image.pixels, image.width, image.height, image.width, &mut features)
+                .extract(
+                    &image.pixels,
+                    image.width,
+                    image.height,
+                    image.width,
+                    &mut features,
+                )
                 .with_context(|| format!("extracting features from {}", path.display()))?;
             runs.push(features.timings);
         }
@@ -365,7 +446,9 @@ fn features(args: &FeaturesArgs) -> Result<()> {
         totals.push(t.total_ms());
         println!(
             "{:<28} {:>9} {:>5} {:>6} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
-            path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default(),
+            path.file_name()
+                .map(|n| n.to_string_lossy())
+                .unwrap_or_default(),
             features.len(),
             features.dim,
             features.global.len(),
@@ -378,7 +461,11 @@ fn features(args: &FeaturesArgs) -> Result<()> {
     }
     totals.sort_by(f64::total_cmp);
     if let Some(median) = totals.get(totals.len() / 2) {
-        println!("{} images, median {:.1} ms per image (first run includes warm-up)", totals.len(), median);
+        println!(
+            "{} images, median {:.1} ms per image (first run includes warm-up)",
+            totals.len(),
+            median
+        );
     }
     Ok(())
 }

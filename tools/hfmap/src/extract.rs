@@ -11,7 +11,8 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use hfloc_net::{
-    DetectorConfig, FeatureExtractor, Features, ModelConfig, ModelSet, NetError, declared_input_size, load_gray,
+    DetectorConfig, FeatureExtractor, Features, ModelConfig, ModelSet, NetError,
+    declared_input_size, load_gray,
 };
 use indicatif::ProgressBar;
 use rayon::prelude::*;
@@ -31,7 +32,9 @@ pub fn input_size(
     if let (Some(w), Some(h)) = (width, height) {
         return Ok((w, h));
     }
-    let (w, h) = declared_input_size(model)?.map(|(h, w)| (w, h)).unwrap_or(fallback);
+    let (w, h) = declared_input_size(model)?
+        .map(|(h, w)| (w, h))
+        .unwrap_or(fallback);
     Ok((width.unwrap_or(w), height.unwrap_or(h)))
 }
 
@@ -96,8 +99,18 @@ impl ExtractorSpec {
         global_size: (usize, usize),
         detector: DetectorConfig,
     ) -> Self {
-        let config = |(width, height): (usize, usize)| ModelConfig { width, height, threads: 1 };
-        Self { model, global_model, local: config(local_size), global: config(global_size), detector }
+        let config = |(width, height): (usize, usize)| ModelConfig {
+            width,
+            height,
+            threads: 1,
+        };
+        Self {
+            model,
+            global_model,
+            local: config(local_size),
+            global: config(global_size),
+            detector,
+        }
     }
 
     fn load(&self) -> Result<FeatureExtractor, BuildError> {

@@ -78,6 +78,26 @@ fn max_probability_difference(a: &[f32], b: &[f32]) -> f32 {
         .fold(0.0, f32::max)
 }
 
+/// `path` loaded at `height x width` (one thread), fountain-P11's first image in its input.
+fn model_fed_the_fountain_image(path: &Path, height: usize, width: usize) -> Model {
+    let mut model = Model::load(
+        path,
+        &ModelConfig {
+            height,
+            width,
+            threads: 1,
+        },
+    )
+    .unwrap();
+    let image = load_gray(&root().join("maps/fountain-P11/images/0000.jpg")).unwrap();
+    let mut resampler = Resampler::new(image.width, image.height, width, height);
+    model
+        .with_input(|input| resampler.resample(&image.pixels, image.width, input))
+        .unwrap()
+        .unwrap();
+    model
+}
+
 struct Agreement {
     keypoint_probability_max_diff: f32,
     local_worst_cosine: f32,
@@ -90,22 +110,7 @@ fn compare_with_onnxruntime(model_file: &str) -> Agreement {
     let (height, width) = declared_input_size(&path)
         .unwrap()
         .expect("test models declare their input size");
-    let mut model = Model::load(
-        &path,
-        &ModelConfig {
-            height,
-            width,
-            threads: 1,
-        },
-    )
-    .unwrap();
-
-    let image = load_gray(&root().join("maps/fountain-P11/images/0000.jpg")).unwrap();
-    let mut resampler = Resampler::new(image.width, image.height, width, height);
-    model
-        .with_input(|input| resampler.resample(&image.pixels, image.width, input))
-        .unwrap()
-        .unwrap();
+    let mut model = model_fed_the_fountain_image(&path, height, width);
 
     let dir = tempfile::tempdir().unwrap();
     let input_path = dir.path().join("input.f32");
@@ -180,21 +185,7 @@ fn hfnet_runs_at_an_input_size_other_than_the_declared_one() {
             .unwrap()
             .expect("test models declare their input size");
         let (height, width) = (height / 2, width / 2);
-        let mut model = Model::load(
-            &path,
-            &ModelConfig {
-                height,
-                width,
-                threads: 1,
-            },
-        )
-        .unwrap();
-        let image = load_gray(&root().join("maps/fountain-P11/images/0000.jpg")).unwrap();
-        let mut resampler = Resampler::new(image.width, image.height, width, height);
-        model
-            .with_input(|input| resampler.resample(&image.pixels, image.width, input))
-            .unwrap()
-            .unwrap();
+        let mut model = model_fed_the_fountain_image(&path, height, width);
         let layout = model.layout().clone();
         assert_eq!((layout.height, layout.width), (height, width), "{file}");
         let outputs = model.run().unwrap();

@@ -266,12 +266,30 @@ impl Model {
     pub fn run(&mut self) -> Result<ModelOutputs, NetError> {
         let input = self.input.clone().into_tvalue();
         let state = &mut self.state;
-        crate::arena::scope(|| state.run(tvec!(input)))
-            .map(ModelOutputs)
-            .map_err(|e| NetError::Inference {
-                path: self.path.clone(),
-                message: format!("{e:#}"),
-            })
+        let outputs = crate::arena::scope(|| state.run(tvec!(input)));
+        #[cfg(target_arch = "x86_64")]
+        clear_upper_vector_state();
+        outputs.map(ModelOutputs).map_err(|e| NetError::Inference {
+            path: self.path.clone(),
+            message: format!("{e:#}"),
+        })
+    }
+}
+
+/// tract's x86 kernels return with the upper halves of the vector registers dirty, and while
+/// they are, every legacy-SSE instruction (this workspace is compiled for the x86-64 baseline)
+/// carries a false dependency on them: NMS and descriptor sampling ran 6.5x slower right
+/// after inference than on their own (50 ms against 7.7 ms at 640x480). `vzeroupper` clears
+/// that state once per run, for all the code that follows on this thread.
+#[cfg(target_arch = "x86_64")]
+fn clear_upper_vector_state() {
+    #[target_feature(enable = "avx")]
+    fn zero_upper() {
+        std::arch::x86_64::_mm256_zeroupper();
+    }
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: AVX was detected just above.
+        unsafe { zero_upper() }
     }
 }
 

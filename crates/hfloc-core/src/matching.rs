@@ -363,6 +363,40 @@ impl NearestTwo {
     /// Fills `self.neighbours[..queries]` with real-valued dot products (i8 scales applied).
     /// Inputs are validated by the caller.
     fn search(&mut self, query: &[f32], queries: usize, db: DbDescriptors<'_>, rows: usize) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: both features were detected just above.
+            return unsafe { self.search_avx2_fma(query, queries, db, rows) };
+        }
+        self.search_with::<false>(query, queries, db, rows);
+    }
+
+    /// [`Self::search`] compiled for AVX2 and FMA. x86 builds target the x86-64 baseline
+    /// (SSE2), which gives the kernel half the vector width and no fused multiply-add; the
+    /// boards' NEON has both in its baseline, so only x86 needs this second copy.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn search_avx2_fma(
+        &mut self,
+        query: &[f32],
+        queries: usize,
+        db: DbDescriptors<'_>,
+        rows: usize,
+    ) {
+        self.search_with::<true>(query, queries, db, rows);
+    }
+
+    /// The search itself, inlined into each compiled copy; `AVX2` selects the AVX2 + FMA
+    /// kernel (true only inside [`Self::search_avx2_fma`]).
+    #[inline(always)]
+    fn search_with<const AVX2: bool>(
+        &mut self,
+        query: &[f32],
+        queries: usize,
+        db: DbDescriptors<'_>,
+        rows: usize,
+    ) {
         let dim = self.dim;
         self.neighbours[..queries].fill(Neighbours::EMPTY);
         if queries == 0 || rows == 0 {
@@ -425,9 +459,10 @@ impl NearestTwo {
                     let panel_range = panel * panel_len..(panel + 1) * panel_len;
                     let block_range = block * block_len..(block + 1) * block_len;
                     let scores = match db {
-                        DbDescriptors::F32(_) | DbDescriptors::F16(_) => {
-                            kernel_f32(&self.query_f32[block_range], &self.panels_f32[panel_range])
-                        }
+                        DbDescriptors::F32(_) | DbDescriptors::F16(_) => kernel_f32::<AVX2>(
+                            &self.query_f32[block_range],
+                            &self.panels_f32[panel_range],
+                        ),
                         DbDescriptors::I8 { .. } => {
                             let acc = kernel_i16(
                                 &self.query_i16[block_range],
@@ -461,8 +496,102 @@ impl NearestTwo {
 /// Register-blocked `QUERY_BLOCK × PANEL_ROWS` dot products over one packed query block
 /// (`[dim][QUERY_BLOCK]`) and one packed panel (`[dim][PANEL_ROWS]`). No horizontal sums:
 /// each step broadcasts one query value against a whole vector of database rows.
+///
+/// Written with intrinsics for NEON and AVX2: LLVM compiled the portable form to scalar
+/// multiply-adds on both (`fmadd s…` on AArch64, `vfmadd231ss` on x86), with the
+/// accumulators spilled on x86.
 #[inline(always)]
-fn kernel_f32(block: &[f32], panel: &[f32]) -> [[f32; PANEL_ROWS]; QUERY_BLOCK] {
+fn kernel_f32<const AVX2: bool>(block: &[f32], panel: &[f32]) -> [[f32; PANEL_ROWS]; QUERY_BLOCK] {
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 {
+        // SAFETY: `AVX2` is true only inside `search_avx2_fma`, entered after detecting
+        // AVX2 and FMA.
+        return unsafe { kernel_f32_avx2(block, panel) };
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        // SAFETY: NEON is part of the AArch64 baseline every aarch64 target of ours has.
+        unsafe { kernel_f32_neon(block, panel) }
+    }
+    #[cfg(not(target_arch = "aarch64"))]
+    {
+        kernel_f32_portable(block, panel)
+    }
+}
+
+/// [`kernel_f32`] on NEON: the 4 × 16 accumulators are 16 `float32x4_t` registers, the panel
+/// step 4 more, out of AArch64's 32.
+#[cfg(target_arch = "aarch64")]
+#[target_feature(enable = "neon")]
+#[inline]
+fn kernel_f32_neon(block: &[f32], panel: &[f32]) -> [[f32; PANEL_ROWS]; QUERY_BLOCK] {
+    use std::arch::aarch64::{float32x4_t, vdupq_n_f32, vfmaq_n_f32, vld1q_f32, vst1q_f32};
+    const LANES: usize = 4;
+    const VECTORS: usize = PANEL_ROWS / LANES;
+    let (block, _) = block.as_chunks::<QUERY_BLOCK>();
+    let (panel, _) = panel.as_chunks::<PANEL_ROWS>();
+    let mut acc: [[float32x4_t; VECTORS]; QUERY_BLOCK] = [[vdupq_n_f32(0.0); VECTORS]; QUERY_BLOCK];
+    for (q, d) in block.iter().zip(panel) {
+        // SAFETY: `d` holds PANEL_ROWS = VECTORS · LANES values, so every load is in bounds.
+        let d: [float32x4_t; VECTORS] =
+            std::array::from_fn(|v| unsafe { vld1q_f32(d.as_ptr().add(v * LANES)) });
+        for (acc_row, &q_value) in acc.iter_mut().zip(q) {
+            for (a, &d_vector) in acc_row.iter_mut().zip(&d) {
+                *a = vfmaq_n_f32(*a, d_vector, q_value);
+            }
+        }
+    }
+    let mut out = [[0.0f32; PANEL_ROWS]; QUERY_BLOCK];
+    for (out_row, acc_row) in out.iter_mut().zip(&acc) {
+        for (v, &a) in acc_row.iter().enumerate() {
+            // SAFETY: `out_row` holds VECTORS · LANES values, so every store is in bounds.
+            unsafe { vst1q_f32(out_row.as_mut_ptr().add(v * LANES), a) };
+        }
+    }
+    out
+}
+
+/// [`kernel_f32`] on AVX2 + FMA: the 4 × 16 accumulators are 8 `__m256` registers.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_f32_avx2(block: &[f32], panel: &[f32]) -> [[f32; PANEL_ROWS]; QUERY_BLOCK] {
+    use std::arch::x86_64::{
+        __m256, _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_set1_ps, _mm256_setzero_ps,
+        _mm256_storeu_ps,
+    };
+    const LANES: usize = 8;
+    const VECTORS: usize = PANEL_ROWS / LANES;
+    let (block, _) = block.as_chunks::<QUERY_BLOCK>();
+    let (panel, _) = panel.as_chunks::<PANEL_ROWS>();
+    let mut acc: [[__m256; VECTORS]; QUERY_BLOCK] = [[_mm256_setzero_ps(); VECTORS]; QUERY_BLOCK];
+    for (q, d) in block.iter().zip(panel) {
+        // SAFETY: `d` holds PANEL_ROWS = VECTORS · LANES values, so every load is in bounds.
+        let d: [__m256; VECTORS] =
+            std::array::from_fn(|v| unsafe { _mm256_loadu_ps(d.as_ptr().add(v * LANES)) });
+        for (acc_row, &q_value) in acc.iter_mut().zip(q) {
+            let q_vector = _mm256_set1_ps(q_value);
+            for (a, &d_vector) in acc_row.iter_mut().zip(&d) {
+                *a = _mm256_fmadd_ps(q_vector, d_vector, *a);
+            }
+        }
+    }
+    let mut out = [[0.0f32; PANEL_ROWS]; QUERY_BLOCK];
+    for (out_row, acc_row) in out.iter_mut().zip(&acc) {
+        for (v, &a) in acc_row.iter().enumerate() {
+            // SAFETY: `out_row` holds VECTORS · LANES values, so every store is in bounds.
+            unsafe { _mm256_storeu_ps(out_row.as_mut_ptr().add(v * LANES), a) };
+        }
+    }
+    out
+}
+
+/// The portable form of [`kernel_f32`], for targets without a written kernel.
+#[cfg_attr(target_arch = "aarch64", allow(dead_code))]
+#[inline(always)]
+fn kernel_f32_portable(block: &[f32], panel: &[f32]) -> [[f32; PANEL_ROWS]; QUERY_BLOCK] {
     let (block, _) = block.as_chunks::<QUERY_BLOCK>();
     let (panel, _) = panel.as_chunks::<PANEL_ROWS>();
     let mut acc = [[0.0f32; PANEL_ROWS]; QUERY_BLOCK];
@@ -1039,10 +1168,17 @@ mod tests {
         ] {
             let query = random_unit_rows(&mut rng, queries, dim);
             let db = random_unit_rows(&mut rng, rows, dim);
-            let mut engine = NearestTwo::new(queries, dim, tile).unwrap();
-            engine.search(&query, queries, DbDescriptors::F32(&db), rows);
             let reference = reference_scores(&query, &db, dim);
-            for (found, expected) in engine.neighbours[..queries].iter().zip(&reference) {
+            // Both compiled copies of the search (on x86: baseline, and the AVX2 + FMA one that
+            // `search` dispatches to where the CPU has them).
+            let mut portable = NearestTwo::new(queries, dim, tile).unwrap();
+            portable.search_with::<false>(&query, queries, DbDescriptors::F32(&db), rows);
+            let mut dispatched = NearestTwo::new(queries, dim, tile).unwrap();
+            dispatched.search(&query, queries, DbDescriptors::F32(&db), rows);
+            let found = portable.neighbours[..queries]
+                .iter()
+                .chain(&dispatched.neighbours[..queries]);
+            for (found, expected) in found.zip(reference.iter().cycle()) {
                 let separated = expected[0].0 - expected[1].0 > 1e-4
                     && (expected.len() < 3 || expected[1].0 - expected[2].0 > 1e-4);
                 if separated {

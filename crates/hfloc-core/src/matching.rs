@@ -464,7 +464,7 @@ impl NearestTwo {
                             &self.panels_f32[panel_range],
                         ),
                         DbDescriptors::I8 { .. } => {
-                            let acc = kernel_i16(
+                            let acc = kernel_i16::<AVX2>(
                                 &self.query_i16[block_range],
                                 &self.panels_i16[panel_range],
                             );
@@ -606,10 +606,103 @@ fn kernel_f32_portable(block: &[f32], panel: &[f32]) -> [[f32; PANEL_ROWS]; QUER
 }
 
 /// Integer twin of [`kernel_f32`]: i16 inputs holding i8 values, exact i32 accumulation
-/// (`smlal` on NEON). Wrapping arithmetic only so overflow checks of debug builds do not
-/// block vectorisation; [`MAX_I8_DIM`] rules real overflow out.
+/// ([`MAX_I8_DIM`] rules overflow out), with intrinsics for the same reason.
 #[inline(always)]
-fn kernel_i16(block: &[i16], panel: &[i16]) -> [[i32; PANEL_ROWS]; QUERY_BLOCK] {
+fn kernel_i16<const AVX2: bool>(block: &[i16], panel: &[i16]) -> [[i32; PANEL_ROWS]; QUERY_BLOCK] {
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 {
+        // SAFETY: as in `kernel_f32`.
+        return unsafe { kernel_i16_avx2(block, panel) };
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        // SAFETY: NEON is part of the AArch64 baseline every aarch64 target of ours has.
+        unsafe { kernel_i16_neon(block, panel) }
+    }
+    #[cfg(not(target_arch = "aarch64"))]
+    {
+        kernel_i16_portable(block, panel)
+    }
+}
+
+/// [`kernel_i16`] on NEON: widening multiply-accumulate (`smlal`) into 16 `int32x4_t`.
+#[cfg(target_arch = "aarch64")]
+#[target_feature(enable = "neon")]
+#[inline]
+fn kernel_i16_neon(block: &[i16], panel: &[i16]) -> [[i32; PANEL_ROWS]; QUERY_BLOCK] {
+    use std::arch::aarch64::{int16x4_t, int32x4_t, vdupq_n_s32, vld1_s16, vmlal_n_s16, vst1q_s32};
+    const LANES: usize = 4;
+    const VECTORS: usize = PANEL_ROWS / LANES;
+    let (block, _) = block.as_chunks::<QUERY_BLOCK>();
+    let (panel, _) = panel.as_chunks::<PANEL_ROWS>();
+    let mut acc: [[int32x4_t; VECTORS]; QUERY_BLOCK] = [[vdupq_n_s32(0); VECTORS]; QUERY_BLOCK];
+    for (q, d) in block.iter().zip(panel) {
+        // SAFETY: `d` holds PANEL_ROWS = VECTORS · LANES values, so every load is in bounds.
+        let d: [int16x4_t; VECTORS] =
+            std::array::from_fn(|v| unsafe { vld1_s16(d.as_ptr().add(v * LANES)) });
+        for (acc_row, &q_value) in acc.iter_mut().zip(q) {
+            for (a, &d_vector) in acc_row.iter_mut().zip(&d) {
+                *a = vmlal_n_s16(*a, d_vector, q_value);
+            }
+        }
+    }
+    let mut out = [[0i32; PANEL_ROWS]; QUERY_BLOCK];
+    for (out_row, acc_row) in out.iter_mut().zip(&acc) {
+        for (v, &a) in acc_row.iter().enumerate() {
+            // SAFETY: `out_row` holds VECTORS · LANES values, so every store is in bounds.
+            unsafe { vst1q_s32(out_row.as_mut_ptr().add(v * LANES), a) };
+        }
+    }
+    out
+}
+
+/// [`kernel_i16`] on AVX2: rows widened to i32 once per step, 8 `__m256i` accumulators.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn kernel_i16_avx2(block: &[i16], panel: &[i16]) -> [[i32; PANEL_ROWS]; QUERY_BLOCK] {
+    use std::arch::x86_64::{
+        __m128i, __m256i, _mm_loadu_si128, _mm256_add_epi32, _mm256_cvtepi16_epi32,
+        _mm256_mullo_epi32, _mm256_set1_epi32, _mm256_setzero_si256, _mm256_storeu_si256,
+    };
+    const LANES: usize = 8;
+    const VECTORS: usize = PANEL_ROWS / LANES;
+    let (block, _) = block.as_chunks::<QUERY_BLOCK>();
+    let (panel, _) = panel.as_chunks::<PANEL_ROWS>();
+    let mut acc: [[__m256i; VECTORS]; QUERY_BLOCK] =
+        [[_mm256_setzero_si256(); VECTORS]; QUERY_BLOCK];
+    for (q, d) in block.iter().zip(panel) {
+        // SAFETY: `d` holds PANEL_ROWS = VECTORS · LANES values, so every 8-lane load is in
+        // bounds; unaligned loads need no alignment.
+        let d: [__m256i; VECTORS] = std::array::from_fn(|v| unsafe {
+            _mm256_cvtepi16_epi32(_mm_loadu_si128(d.as_ptr().add(v * LANES).cast::<__m128i>()))
+        });
+        for (acc_row, &q_value) in acc.iter_mut().zip(q) {
+            let q_vector = _mm256_set1_epi32(i32::from(q_value));
+            for (a, &d_vector) in acc_row.iter_mut().zip(&d) {
+                *a = _mm256_add_epi32(*a, _mm256_mullo_epi32(q_vector, d_vector));
+            }
+        }
+    }
+    let mut out = [[0i32; PANEL_ROWS]; QUERY_BLOCK];
+    for (out_row, acc_row) in out.iter_mut().zip(&acc) {
+        for (v, &a) in acc_row.iter().enumerate() {
+            // SAFETY: `out_row` holds VECTORS · LANES values, so every store is in bounds.
+            unsafe {
+                _mm256_storeu_si256(out_row.as_mut_ptr().add(v * LANES).cast::<__m256i>(), a)
+            };
+        }
+    }
+    out
+}
+
+/// The portable form of [`kernel_i16`]. Wrapping arithmetic only so the overflow checks of
+/// debug builds stay out of the loop.
+#[cfg_attr(target_arch = "aarch64", allow(dead_code))]
+#[inline(always)]
+fn kernel_i16_portable(block: &[i16], panel: &[i16]) -> [[i32; PANEL_ROWS]; QUERY_BLOCK] {
     let (block, _) = block.as_chunks::<QUERY_BLOCK>();
     let (panel, _) = panel.as_chunks::<PANEL_ROWS>();
     let mut acc = [[0i32; PANEL_ROWS]; QUERY_BLOCK];
@@ -1190,6 +1283,40 @@ mod tests {
                 assert!((f64::from(found.best) - expected[0].0).abs() < 1e-4);
                 assert!((f64::from(found.second) - expected[1].0).abs() < 1e-4);
             }
+        }
+    }
+
+    #[test]
+    fn simd_kernels_agree_with_the_portable_kernels() {
+        #[cfg(target_arch = "x86_64")]
+        if !(std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma"))
+        {
+            return; // this CPU only ever runs the portable kernels
+        }
+        let mut rng = TestRng::new(13);
+        for dim in [1, 3, 16, 128, 257] {
+            let block: Vec<f32> = (0..QUERY_BLOCK * dim).map(|_| rng.normal()).collect();
+            let panel: Vec<f32> = (0..PANEL_ROWS * dim).map(|_| rng.normal()).collect();
+            let expected = kernel_f32_portable(&block, &panel);
+            // `true` selects AVX2 on x86 (detected above); aarch64 always takes NEON.
+            let got = kernel_f32::<true>(&block, &panel);
+            for (got_row, expected_row) in got.iter().zip(&expected) {
+                for (g, e) in got_row.iter().zip(expected_row) {
+                    assert!(
+                        (g - e).abs() <= 1e-4 * (1.0 + e.abs()),
+                        "dim {dim}: {g} vs {e}"
+                    );
+                }
+            }
+            let small = |rng: &mut TestRng| rng.below(255) as i16 - 127;
+            let block: Vec<i16> = (0..QUERY_BLOCK * dim).map(|_| small(&mut rng)).collect();
+            let panel: Vec<i16> = (0..PANEL_ROWS * dim).map(|_| small(&mut rng)).collect();
+            assert_eq!(
+                kernel_i16::<true>(&block, &panel),
+                kernel_i16_portable(&block, &panel),
+                "dim {dim}"
+            );
         }
     }
 

@@ -10,7 +10,8 @@ two nearest rows per query (what the ratio test needs). Retrieval: PCA projectio
 BLAS path for f16, which our kernel reads). BLAS threads are set before numpy is imported
 (`--threads`, default 1, like our single-threaded kernels).
 
-With --criterion DIR (default: target/criterion when it exists) our medians are read from
+With --criterion DIR (default: $CARGO_TARGET_DIR/criterion, else target/criterion, when it
+exists) our medians are read from
 criterion's estimates.json files and the ratio ours/peer is printed next to each row.
 """
 import argparse
@@ -27,7 +28,8 @@ def parse():
     p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--large", action="store_true", help="also 100k observations (a few GB of RAM)")
     root = Path(__file__).resolve().parents[2]
-    p.add_argument("--criterion", type=Path, default=root / "target" / "criterion")
+    target = Path(os.environ["CARGO_TARGET_DIR"]) if os.environ.get("CARGO_TARGET_DIR") else root / "target"
+    p.add_argument("--criterion", type=Path, default=target / "criterion")
     return p.parse_args()
 
 

@@ -81,8 +81,8 @@ impl OutputLayout {
                     };
                     if *h == 0
                         || *w == 0
-                        || height % h != 0
-                        || width % w != 0
+                        || !height.is_multiple_of(*h)
+                        || !width.is_multiple_of(*w)
                         || height / h != width / w
                     {
                         return Err(err(format!(

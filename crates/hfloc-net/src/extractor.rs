@@ -10,6 +10,9 @@ use crate::postprocess::{DetectorConfig, KeypointDetector, sample_descriptors};
 use crate::preprocess::Resampler;
 
 /// The networks one extractor runs: the paper's HF-Net, or its two-network configuration.
+// One value per extractor, built at start-up and never moved on the hot path: boxing the
+// two-network variant would buy nothing but an indirection.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum ModelSet {
     /// One model carrying keypoints, local and global descriptors.

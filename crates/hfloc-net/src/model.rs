@@ -118,8 +118,8 @@ impl Model {
     /// Loads `path`, fixes the input to `[1, 1, height, width]`, optimises and checks the contract.
     pub fn load(path: &Path, config: &ModelConfig) -> Result<Self, NetError> {
         exclude_faulty_kernels();
-        if config.height % 8 != 0
-            || config.width % 8 != 0
+        if !config.height.is_multiple_of(8)
+            || !config.width.is_multiple_of(8)
             || config.height == 0
             || config.width == 0
         {

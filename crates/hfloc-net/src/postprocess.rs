@@ -103,9 +103,9 @@ impl KeypointDetector {
         for y in 0..h {
             let row = &probs[y * w..(y + 1) * w];
             let out = &mut self.row_max[y * w..(y + 1) * w];
-            for x in 0..w {
+            for (x, o) in out.iter_mut().enumerate() {
                 let (lo, hi) = (x.saturating_sub(r), (x + r + 1).min(w));
-                out[x] = row[lo..hi]
+                *o = row[lo..hi]
                     .iter()
                     .copied()
                     .fold(f32::NEG_INFINITY, f32::max);

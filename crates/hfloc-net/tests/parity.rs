@@ -2,7 +2,7 @@
 //!
 //! Needs the generated test models (`tools/setup.sh` writes them to `build/models/test`) and
 //! the project's Python venv with onnxruntime (`HFLOC_PYTHON`, default `.venv/bin/python`).
-#![allow(clippy::unwrap_used, clippy::panic)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -2,56 +2,11 @@
 //! own scratch per frame. GREY and YUYV conversions allocate nothing. Counted per thread.
 #![allow(clippy::unwrap_used)]
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use hfloc_camera::convert::{MjpegDecoder, grey_to_gray, yuyv_to_gray};
-
-struct CountingAllocator;
-
-thread_local! {
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn count_one() {
-    let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-}
-
-// SAFETY: forwards every call unchanged to the system allocator; the counter is a
-// const-initialised thread-local `Cell`, which never allocates.
-unsafe impl GlobalAlloc for CountingAllocator {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count_one();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        count_one();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count_one();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
+use hfloc_testkit::{CountingAllocator, allocations_during};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
-
-fn allocations_during(f: impl FnOnce()) -> u64 {
-    let before = ALLOCATIONS.with(Cell::get);
-    f();
-    ALLOCATIONS.with(Cell::get) - before
-}
 
 #[test]
 fn grey_and_yuyv_conversions_allocate_nothing() {
@@ -59,7 +14,7 @@ fn grey_and_yuyv_conversions_allocate_nothing() {
     let grey = vec![7u8; (width * height) as usize];
     let yuyv = vec![7u8; (width * height * 2) as usize];
     let mut out = vec![0u8; (width * height) as usize];
-    let count = allocations_during(|| {
+    let (count, ()) = allocations_during(|| {
         grey_to_gray(&grey, width as usize, width, height, &mut out).unwrap();
         yuyv_to_gray(&yuyv, width as usize * 2, width, height, &mut out).unwrap();
     });
@@ -78,7 +33,7 @@ fn mjpeg_decoding_allocates_a_bounded_scratch_per_frame() {
     let mut out = vec![0u8; (width * height) as usize];
     decoder.decode_into(&jpeg, width, height, &mut out).unwrap();
     let frames = 10;
-    let count = allocations_during(|| {
+    let (count, ()) = allocations_during(|| {
         for _ in 0..frames {
             decoder.decode_into(&jpeg, width, height, &mut out).unwrap();
         }

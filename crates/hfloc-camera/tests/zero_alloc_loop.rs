@@ -6,7 +6,6 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::fmt::Write as _;
 use std::net::UdpSocket;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -17,36 +16,7 @@ use hfloc_camera::{
     Backoff, FrameContext, FrameOutcome, FrameProcessor, GrayFrame, LoopConfig, PoseRecord,
     PoseSink, ReplayOptions, ReplaySize, ReplaySource, SinkOutcome, SinkStats, run_loop,
 };
-
-struct CountingAllocator;
-
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-
-// SAFETY: forwards every call unchanged to the system allocator; the counter is an atomic.
-unsafe impl GlobalAlloc for CountingAllocator {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
+use hfloc_testkit::{CountingAllocator, process_allocations};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -94,11 +64,11 @@ impl FrameProcessor for AllocationWindow<'_> {
     fn process(&mut self, frame: &GrayFrame, context: &FrameContext) -> FrameOutcome {
         self.frames += 1;
         if self.frames == WARMUP_FRAMES {
-            self.at_start = ALLOCATIONS.load(Ordering::SeqCst);
+            self.at_start = process_allocations();
             self.logged_at_start = LOGGER.lines.load(Ordering::SeqCst);
         }
         if self.frames == WARMUP_FRAMES + MEASURED_FRAMES {
-            self.at_end = ALLOCATIONS.load(Ordering::SeqCst);
+            self.at_end = process_allocations();
             self.logged_at_end = LOGGER.lines.load(Ordering::SeqCst);
             self.stop.store(true, Ordering::SeqCst);
         }

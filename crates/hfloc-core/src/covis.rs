@@ -407,7 +407,7 @@ mod tests {
         let priors = priors(&[(0, 0.9), (2, 0.8), (1, 0.7), (3, 0.6)]);
         let mut places = heapless::Vec::new();
         let mut points = [0u32; 16];
-        let allocations = allocations_during(|| {
+        let (allocations, ()) = allocations_during(|| {
             clusterer
                 .cluster(
                     &priors,

@@ -1089,57 +1089,10 @@ pub(crate) mod test_support {
     //! Deterministic random data for tests, without an external RNG crate, and an
     //! allocation counter proving that hot paths never touch the heap.
 
-    use std::alloc::{GlobalAlloc, Layout, System};
-    use std::cell::Cell;
-
-    thread_local! {
-        /// Per thread, so tests running in parallel do not see each other's allocations.
-        static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
-    }
-
-    /// The system allocator, counting allocations of the calling thread.
-    struct CountingAllocator;
-
-    fn count_allocation() {
-        // `try_with`: the allocator may run while thread-locals are being torn down.
-        let _ = ALLOCATIONS.try_with(|count| count.set(count.get() + 1));
-    }
-
-    // SAFETY: every call is forwarded unchanged to `System`.
-    unsafe impl GlobalAlloc for CountingAllocator {
-        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-            count_allocation();
-            // SAFETY: the caller upholds `GlobalAlloc::alloc`'s contract.
-            unsafe { System.alloc(layout) }
-        }
-
-        unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-            count_allocation();
-            // SAFETY: as for `alloc`.
-            unsafe { System.alloc_zeroed(layout) }
-        }
-
-        unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-            count_allocation();
-            // SAFETY: `ptr` came from this allocator, which is `System`.
-            unsafe { System.realloc(ptr, layout, new_size) }
-        }
-
-        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-            // SAFETY: `ptr` came from this allocator, which is `System`.
-            unsafe { System.dealloc(ptr, layout) }
-        }
-    }
+    pub use hfloc_testkit::allocations_during;
 
     #[global_allocator]
-    static COUNTING_ALLOCATOR: CountingAllocator = CountingAllocator;
-
-    /// Number of heap allocations (and reallocations) `f` made on this thread.
-    pub fn allocations_during(f: impl FnOnce()) -> usize {
-        let before = ALLOCATIONS.with(Cell::get);
-        f();
-        ALLOCATIONS.with(Cell::get) - before
-    }
+    static COUNTING_ALLOCATOR: hfloc_testkit::CountingAllocator = hfloc_testkit::CountingAllocator;
 
     /// SplitMix64: tiny, well-mixed, reproducible.
     #[derive(Debug, Clone)]
@@ -1749,7 +1702,7 @@ mod tests {
     #[test]
     fn matching_does_not_allocate_after_construction() {
         assert!(
-            allocations_during(|| drop(std::hint::black_box(vec![0u8; 16]))) > 0,
+            allocations_during(|| drop(std::hint::black_box(vec![0u8; 16]))).0 > 0,
             "the counter must see allocations"
         );
         let ClearMarginScene {
@@ -1773,7 +1726,7 @@ mod tests {
         ] {
             buffer.clear();
             fixed.clear();
-            let allocations = allocations_during(|| {
+            let (allocations, ()) = allocations_during(|| {
                 matcher
                     .match_landmark_aware(&query, db, &points, 0.9, &mut buffer)
                     .unwrap();

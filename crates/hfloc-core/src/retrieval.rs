@@ -589,7 +589,7 @@ mod tests {
         let refs_f16: Vec<f16> = data.iter().map(|&v| f16::from_f32(v)).collect();
         let mut projected = [0.0f32; 8];
         let mut priors = heapless::Vec::new();
-        let allocations = allocations_during(|| {
+        let (allocations, ()) = allocations_during(|| {
             pca.project(&data[..dim], &mut projected).unwrap();
             top_k(&data[..dim], DbDescriptors::F16(&refs_f16), 10, &mut priors).unwrap();
         });

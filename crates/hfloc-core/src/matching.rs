@@ -388,7 +388,7 @@ impl NearestTwo {
     }
 
     /// The search itself, inlined into each compiled copy; `AVX2` selects the AVX2 + FMA
-    /// kernel (true only inside [`Self::search_avx2_fma`]).
+    /// kernels, so it may be true only where both were detected ([`Self::search_avx2_fma`]).
     #[inline(always)]
     fn search_with<const AVX2: bool>(
         &mut self,
@@ -504,8 +504,8 @@ impl NearestTwo {
 fn kernel_f32<const AVX2: bool>(block: &[f32], panel: &[f32]) -> [[f32; PANEL_ROWS]; QUERY_BLOCK] {
     #[cfg(target_arch = "x86_64")]
     if AVX2 {
-        // SAFETY: `AVX2` is true only inside `search_avx2_fma`, entered after detecting
-        // AVX2 and FMA.
+        // SAFETY: callers pass `AVX2 = true` only where AVX2 and FMA were detected
+        // (`search_avx2_fma`, and the kernel test).
         return unsafe { kernel_f32_avx2(block, panel) };
     }
     #[cfg(target_arch = "aarch64")]
@@ -611,7 +611,7 @@ fn kernel_f32_portable(block: &[f32], panel: &[f32]) -> [[f32; PANEL_ROWS]; QUER
 fn kernel_i16<const AVX2: bool>(block: &[i16], panel: &[i16]) -> [[i32; PANEL_ROWS]; QUERY_BLOCK] {
     #[cfg(target_arch = "x86_64")]
     if AVX2 {
-        // SAFETY: as in `kernel_f32`.
+        // SAFETY: as in `kernel_f32` (the i16 kernel needs AVX2 only).
         return unsafe { kernel_i16_avx2(block, panel) };
     }
     #[cfg(target_arch = "aarch64")]

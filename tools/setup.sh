@@ -9,7 +9,8 @@ log() { printf '[setup] %s\n' "$*" >&2; }
 
 command -v cargo >/dev/null || { log "cargo not found: install Rust (rustup) first"; exit 1; }
 # rustfmt for the formatting check in tools/test.sh (rustup's minimal profile leaves it out).
-cargo fmt --version >/dev/null 2>&1 || rustup component add rustfmt
+cargo fmt --version >/dev/null 2>&1 || rustup component add rustfmt \
+  || log "rustfmt unavailable (rustup could not add it): tools/test.sh will skip the format check"
 
 # libclang for the v4l crate's bindgen (V4L2 capture in hfloc-camera).
 if ! compgen -G "/usr/lib/llvm-*/lib/libclang*.so*" >/dev/null; then

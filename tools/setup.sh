@@ -12,8 +12,11 @@ command -v cargo >/dev/null || { log "cargo not found: install Rust (rustup) fir
 cargo fmt --version >/dev/null 2>&1 || rustup component add rustfmt \
   || log "rustfmt unavailable (rustup could not add it): tools/test.sh will skip the format check"
 
-# libclang for the v4l crate's bindgen (V4L2 capture in hfloc-camera).
-if ! compgen -G "/usr/lib/llvm-*/lib/libclang*.so*" >/dev/null; then
+# libclang for the v4l crate's bindgen (V4L2 capture in hfloc-camera). Test for the very
+# file clang-sys loads (libclang.so or libclang-N.so): libclang-cpp.so, which llvm-dev brings
+# alone, is another library and does not do.
+if ! compgen -G "/usr/lib/llvm-*/lib/libclang.so*" >/dev/null \
+  && ! compgen -G "/usr/lib/*/libclang-[0-9]*.so*" >/dev/null; then
   log "installing libclang-dev (bindgen for V4L2)"
   export DEBIAN_FRONTEND=noninteractive
   apt-get update -qq && apt-get install -y -qq libclang-dev >/dev/null

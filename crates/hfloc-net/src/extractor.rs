@@ -180,6 +180,15 @@ impl FeatureExtractor {
         &self.models
     }
 
+    /// The local-feature model, holding the input of the last extraction (for profiling).
+    pub fn local_model_mut(&mut self) -> &mut Model {
+        match &mut self.models {
+            ModelSet::HfNet(m) | ModelSet::LocalOnly(m) | ModelSet::TwoNetwork { local: m, .. } => {
+                m
+            }
+        }
+    }
+
     pub fn local_layout(&self) -> &OutputLayout {
         self.models.local().layout()
     }

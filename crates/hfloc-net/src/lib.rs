@@ -18,6 +18,6 @@ pub use error::NetError;
 pub use extractor::{ExtractTimings, FeatureExtractor, Features, ModelSet};
 #[cfg(target_arch = "x86_64")]
 pub use model::EXCLUDED_TRACT_KERNELS;
-pub use model::{Model, ModelConfig, ModelOutputs, declared_input_size};
+pub use model::{Model, ModelConfig, ModelOutputs, NodeProfile, declared_input_size};
 pub use postprocess::{DetectorConfig, KeypointDetector, sample_descriptors};
 pub use preprocess::{GrayImage, Resampler, load_gray};

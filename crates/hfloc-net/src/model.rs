@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::time::Instant;
 
 use tract_onnx::prelude::*;
 
@@ -273,6 +274,73 @@ impl Model {
             path: self.path.clone(),
             message: format!("{e:#}"),
         })
+    }
+}
+
+/// One node of the optimised graph in [`Model::profile`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct NodeProfile {
+    pub name: String,
+    /// tract's operator name (`OptMatMul`, `DepthWise`, ...).
+    pub op: String,
+    /// Fastest of the profiled runs: on a shared machine the minimum drops the runs that
+    /// another process interrupted, and the per-node minima still add up to a frame.
+    pub best_ms: f64,
+    /// Multiply-adds tract counts for the node (0 where it counts none).
+    pub macs: u64,
+}
+
+impl Model {
+    /// Runs the model `runs` times on the current input, timing every node of tract's plan:
+    /// the per-operator profile of `tract --profile`, on any device the binary runs on.
+    pub fn profile(&mut self, runs: usize) -> Result<Vec<NodeProfile>, NetError> {
+        let err = |e: TractError| NetError::Inference {
+            path: self.path.clone(),
+            message: format!("{e:#}"),
+        };
+        let mut nodes: Vec<Option<NodeProfile>> = Vec::new();
+        for _ in 0..runs.max(1) {
+            let input = self.input.clone().into_tvalue();
+            self.state
+                .run_plan_with_eval(tvec!(input), |ctx, state, node, inputs| {
+                    let start = Instant::now();
+                    let outputs = tract_onnx::tract_core::plan::eval(ctx, state, node, inputs);
+                    let ms = start.elapsed().as_secs_f64() * 1e3;
+                    if nodes.len() <= node.id {
+                        nodes.resize(node.id + 1, None);
+                    }
+                    let entry = nodes[node.id].get_or_insert_with(|| NodeProfile {
+                        name: node.name.clone(),
+                        op: node.op().name().to_string(),
+                        best_ms: f64::INFINITY,
+                        macs: 0,
+                    });
+                    entry.best_ms = entry.best_ms.min(ms);
+                    outputs
+                })
+                .map_err(err)?;
+            #[cfg(target_arch = "x86_64")]
+            clear_upper_vector_state();
+        }
+        let model = self.state.model();
+        let mut profile: Vec<NodeProfile> = nodes.into_iter().flatten().collect();
+        for entry in &mut profile {
+            let Some(node) = model.nodes().iter().find(|n| n.name == entry.name) else {
+                continue;
+            };
+            let Ok(inputs) = model.node_input_facts(node.id) else {
+                continue;
+            };
+            if let Ok(costs) = node.op.cost(&inputs) {
+                entry.macs = costs
+                    .iter()
+                    .filter(|(c, _)| matches!(c, tract_onnx::tract_core::ops::Cost::FMA(_)))
+                    .filter_map(|(_, n)| n.to_i64().ok())
+                    .map(|n| n as u64)
+                    .sum();
+            }
+        }
+        Ok(profile)
     }
 }
 

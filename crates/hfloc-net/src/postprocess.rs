@@ -14,6 +14,10 @@ pub struct DetectorConfig {
     /// Keypoints closer than this to the image border are dropped (their descriptors
     /// would be sampled from padding).
     pub border: usize,
+    /// Refine each keypoint to the probability-weighted centroid of its 3x3 neighbourhood:
+    /// the score map is the network's input grid, so at a low input size an integer position
+    /// alone costs a source-pixel quantisation of half the resize factor.
+    pub subpixel: bool,
 }
 
 impl Default for DetectorConfig {
@@ -23,6 +27,7 @@ impl Default for DetectorConfig {
             max_keypoints: 2000,
             threshold: 0.005,
             border: 4,
+            subpixel: false,
         }
     }
 }
@@ -143,11 +148,35 @@ impl KeypointDetector {
         keypoints.clear();
         scores.clear();
         for &(s, i) in &self.candidates {
-            let i = i as usize;
-            keypoints.push([(i % w) as f32, (i / w) as f32]);
+            let (x, y) = (i as usize % w, i as usize / w);
+            let (dx, dy) = if self.config.subpixel {
+                centroid_offset(probs, w, h, x, y)
+            } else {
+                (0.0, 0.0)
+            };
+            keypoints.push([x as f32 + dx, y as f32 + dy]);
             scores.push(s);
         }
         Ok(())
+    }
+}
+
+/// Offset of the probability-weighted centroid of the 3x3 window around `(x, y)` from its
+/// centre, in pixels (each component within ±1); zero where the window holds no mass.
+fn centroid_offset(probs: &[f32], w: usize, h: usize, x: usize, y: usize) -> (f32, f32) {
+    let (mut sum, mut sx, mut sy) = (0.0f32, 0.0f32, 0.0f32);
+    for yy in y.saturating_sub(1)..(y + 2).min(h) {
+        for xx in x.saturating_sub(1)..(x + 2).min(w) {
+            let p = probs[yy * w + xx];
+            sum += p;
+            sx += p * (xx as f32 - x as f32);
+            sy += p * (yy as f32 - y as f32);
+        }
+    }
+    if sum > 0.0 {
+        (sx / sum, sy / sum)
+    } else {
+        (0.0, 0.0)
     }
 }
 
@@ -243,6 +272,7 @@ mod tests {
             max_keypoints: 10,
             threshold: 0.01,
             border: 0,
+            subpixel: false,
         };
         let mut d = KeypointDetector::new(KeypointLayout::Dense, 32, 32, cfg);
         let m = dense(32, 32, &[(10, 10, 0.9), (12, 13, 0.5), (10, 20, 0.7)]);
@@ -259,6 +289,7 @@ mod tests {
             max_keypoints: 3,
             threshold: 0.0,
             border: 0,
+            subpixel: false,
         };
         let mut d = KeypointDetector::new(KeypointLayout::Dense, 16, 16, cfg);
         let peaks: Vec<_> = (0..5)
@@ -283,6 +314,7 @@ mod tests {
             max_keypoints: 5,
             threshold: 0.5,
             border: 0,
+            subpixel: false,
         };
         let mut d = KeypointDetector::new(
             KeypointLayout::Cells {
@@ -313,6 +345,7 @@ mod tests {
             16,
             DetectorConfig {
                 border: 0,
+                subpixel: false,
                 ..DetectorConfig::default()
             },
         );
@@ -328,12 +361,36 @@ mod tests {
             max_keypoints: 10,
             threshold: 0.1,
             border: 4,
+            subpixel: false,
         };
         let mut d = KeypointDetector::new(KeypointLayout::Dense, 16, 16, cfg);
         let (mut k, mut s) = (Vec::new(), Vec::new());
         d.detect(&dense(16, 16, &[(1, 1, 0.9), (8, 8, 0.8)]), &mut k, &mut s)
             .unwrap();
         assert_eq!(k, vec![[8.0, 8.0]]);
+    }
+
+    #[test]
+    fn subpixel_refinement_moves_a_keypoint_towards_the_mass_of_its_neighbours() {
+        let cfg = DetectorConfig {
+            nms_radius: 2,
+            max_keypoints: 10,
+            threshold: 0.01,
+            border: 0,
+            subpixel: true,
+        };
+        let mut d = KeypointDetector::new(KeypointLayout::Dense, 16, 16, cfg);
+        // Peak at (5, 7), a third of its mass again to the right and none elsewhere.
+        let m = dense(16, 16, &[(7, 5, 0.6), (7, 6, 0.3)]);
+        let (mut k, mut s) = (Vec::new(), Vec::new());
+        d.detect(&m, &mut k, &mut s).unwrap();
+        assert_eq!(k.len(), 1);
+        assert!((k[0][0] - (5.0 + 0.3 / 0.9)).abs() < 1e-6, "{k:?}");
+        assert_eq!(k[0][1], 7.0);
+        // A symmetric neighbourhood leaves the integer position.
+        let m = dense(16, 16, &[(7, 5, 0.6), (7, 4, 0.2), (7, 6, 0.2)]);
+        d.detect(&m, &mut k, &mut s).unwrap();
+        assert_eq!(k, vec![[5.0, 7.0]]);
     }
 
     #[test]

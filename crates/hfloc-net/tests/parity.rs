@@ -243,3 +243,29 @@ fn loading_a_model_keeps_tracts_amx_int8_kernel_out_of_the_pool() {
         native()
     );
 }
+
+#[test]
+fn operator_profile_times_every_convolution_and_counts_its_multiply_adds() {
+    let mut model = model_fed_the_fountain_image(&test_model("hfnet-test-fp32.onnx"), 240, 320);
+    let profile = model.profile(2).unwrap();
+    assert!(
+        profile
+            .iter()
+            .all(|n| n.best_ms.is_finite() && n.best_ms >= 0.0)
+    );
+    let mut names: Vec<&str> = profile.iter().map(|n| n.name.as_str()).collect();
+    names.sort_unstable();
+    names.dedup();
+    assert_eq!(names.len(), profile.len(), "one entry per node");
+    // The heads' two 3x3 convolutions (96 channels in at width 0.75, 128 out) alone are
+    // 2 x 30 x 40 x 9 x 96 x 128 MACs at 320x240; the whole network's count must include them
+    // and stay within the architecture's order of magnitude (about 1 G at this size).
+    let macs: u64 = profile.iter().map(|n| n.macs).sum();
+    assert!(macs > 2 * 30 * 40 * 9 * 96 * 128, "{macs} MACs");
+    assert!(macs < 4_000_000_000, "{macs} MACs");
+    assert!(
+        profile
+            .iter()
+            .any(|n| n.op.contains("MatMul") && n.macs > 0)
+    );
+}

@@ -121,6 +121,10 @@ struct FeaturesArgs {
     /// Runs per image; the table reports the median run (the first run warms up).
     #[arg(long, default_value_t = 1)]
     repeat: usize,
+    /// After the first image, time every operator of the local model over this many runs
+    /// and print the per-operator profile (fastest run of each node).
+    #[arg(long)]
+    profile_ops: Option<usize>,
 }
 
 #[derive(Debug, Args)]
@@ -459,6 +463,9 @@ fn features(args: &FeaturesArgs) -> Result<()> {
             t.total_ms()
         );
     }
+    if let Some(runs) = args.profile_ops {
+        print_operator_profile(extractor.local_model_mut().profile(runs)?);
+    }
     totals.sort_by(f64::total_cmp);
     if let Some(median) = totals.get(totals.len() / 2) {
         println!(
@@ -468,4 +475,59 @@ fn features(args: &FeaturesArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The per-operator table of `features --profile-ops`: totals per operator kind, then the
+/// slowest nodes, with tract's multiply-add counts as GMAC/s.
+#[allow(clippy::print_stdout)] // the report is the command's output
+fn print_operator_profile(profile: Vec<hfloc_net::NodeProfile>) {
+    let total: f64 = profile.iter().map(|n| n.best_ms).sum();
+    let mut kinds: Vec<(String, f64, u64, usize)> = Vec::new();
+    for node in &profile {
+        match kinds.iter_mut().find(|k| k.0 == node.op) {
+            Some(kind) => {
+                kind.1 += node.best_ms;
+                kind.2 += node.macs;
+                kind.3 += 1;
+            }
+            None => kinds.push((node.op.clone(), node.best_ms, node.macs, 1)),
+        }
+    }
+    kinds.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let gmacs = |macs: u64, ms: f64| {
+        if ms > 0.0 {
+            macs as f64 / ms / 1e6
+        } else {
+            0.0
+        }
+    };
+    println!("operator profile: {total:.1} ms per run (sum of per-node minima)");
+    println!(
+        "{:<28} {:>6} {:>9} {:>6} {:>9} {:>7}",
+        "op", "nodes", "ms", "%", "MMAC", "GMAC/s"
+    );
+    for (op, ms, macs, count) in &kinds {
+        println!(
+            "{op:<28} {count:>6} {ms:>9.2} {:>6.1} {:>9.1} {:>7.1}",
+            100.0 * ms / total,
+            *macs as f64 / 1e6,
+            gmacs(*macs, *ms)
+        );
+    }
+    let mut slowest: Vec<&hfloc_net::NodeProfile> = profile.iter().collect();
+    slowest.sort_by(|a, b| b.best_ms.total_cmp(&a.best_ms));
+    println!(
+        "{:<60} {:<20} {:>8} {:>9} {:>7}",
+        "slowest nodes", "op", "ms", "MMAC", "GMAC/s"
+    );
+    for node in slowest.iter().take(25) {
+        println!(
+            "{:<60} {:<20} {:>8.2} {:>9.1} {:>7.1}",
+            node.name,
+            node.op,
+            node.best_ms,
+            node.macs as f64 / 1e6,
+            gmacs(node.macs, node.best_ms)
+        );
+    }
 }

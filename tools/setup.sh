@@ -1,7 +1,17 @@
 #!/usr/bin/env bash
-# Installs what hfloc's build, tests and demo need on a fresh Debian machine, and generates
-# the CI test models. Idempotent: a second run only checks.
+# Installs what hfloc's build needs on a fresh Debian machine (the demo needs nothing more);
+# with --tests also the Python model tooling and the CI test models the test suite runs.
+# Idempotent: a second run only checks.
+#
+#   bash tools/setup.sh           # build prerequisites (tools/demo.sh)
+#   bash tools/setup.sh --tests   # and Python + test models (tools/test.sh)
 set -euo pipefail
+tests=0
+case "${1:-}" in
+  --tests) tests=1 ;;
+  "") ;;
+  *) printf '[setup] unknown argument %s (only --tests)\n' "$1" >&2; exit 2 ;;
+esac
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 
@@ -22,13 +32,23 @@ if ! compgen -G "/usr/lib/llvm-*/lib/libclang.so*" >/dev/null \
   apt-get update -qq && apt-get install -y -qq libclang-dev >/dev/null
 fi
 
-# Python model tooling: Debian's CPU PyTorch, a venv with onnx and onnxruntime.
-bash tools/model/setup.sh
+if [ "$tests" = 1 ]; then
+  # Python model tooling: Debian's CPU PyTorch, a venv with onnx and onnxruntime.
+  bash tools/model/setup.sh
 
-# The architecture-true HF-Net with seeded random weights, fp32 and int8, for the tests.
-test_models=build/models/test
-if [ ! -s "$test_models/hfnet-test-fp32.onnx" ] || [ ! -s "$test_models/hfnet-test-int8.onnx" ]; then
-  log "exporting the HF-Net test models to $test_models"
-  .venv/bin/python tools/model/export_test_model.py --seed 0 --height 240 --width 320 --out "$test_models"
+  # The architecture-true HF-Net with seeded random weights, fp32 and int8, for the tests. Its
+  # BN and int8 calibration reads ../shared/trainpool (what CI has); a clone without it
+  # calibrates on the bundled scene's images instead (other weights, same architecture).
+  test_models=build/models/test
+  if [ ! -s "$test_models/hfnet-test-fp32.onnx" ] || [ ! -s "$test_models/hfnet-test-int8.onnx" ]; then
+    calib=()
+    if [ ! -d ../shared/trainpool ]; then
+      log "../shared/trainpool not found: calibrating the test models on maps/fountain-P11/images"
+      calib=(--calib-dir maps/fountain-P11/images --calib-count 11)
+    fi
+    log "exporting the HF-Net test models to $test_models"
+    .venv/bin/python tools/model/export_test_model.py --seed 0 --height 240 --width 320 \
+      "${calib[@]}" --out "$test_models"
+  fi
 fi
 log "ready"

@@ -3,7 +3,7 @@
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
-bash tools/setup.sh
+bash tools/setup.sh --tests
 # Formatting first: it takes a second and names the file that drifted.
 if cargo fmt --version >/dev/null 2>&1; then
   cargo fmt --all -- --check

@@ -100,12 +100,21 @@ impl Default for ReplayOptions {
     }
 }
 
+/// One replayed image: its decoded pixels, or the file that could not be decoded.
+#[derive(Debug)]
+enum Slot {
+    Frame(Vec<u8>),
+    /// Served as [`SourceError::CorruptFrame`] in its turn, as a camera delivers a corrupt
+    /// frame: the loop counts it and asks for the next one.
+    Corrupt(PathBuf),
+}
+
 /// Serves decoded images at a fixed rate, like a camera.
 #[derive(Debug)]
 pub struct ReplaySource {
     origin: PathBuf,
     format: FrameFormat,
-    frames: Vec<Vec<u8>>,
+    frames: Vec<Slot>,
     period: Option<Duration>,
     looping: bool,
     next_index: usize,
@@ -168,7 +177,9 @@ pub fn replay_image_paths(path: &Path) -> Result<Vec<PathBuf>, SourceError> {
 
 impl ReplaySource {
     /// Decodes every image of a folder or list file into memory, converted to grayscale and
-    /// sized per `options.size`.
+    /// sized per `options.size`. A file that cannot be read or decoded is logged once, here,
+    /// and served as a corrupt frame in its turn; only a folder with no decodable image is
+    /// refused.
     pub fn open(path: &Path, options: ReplayOptions) -> Result<Self, SourceError> {
         let paths = replay_image_paths(path)?;
         let mut format = match options.size {
@@ -178,9 +189,17 @@ impl ReplaySource {
         let mut frames = Vec::with_capacity(paths.len());
         let mut total_bytes = 0usize;
         for image_path in &paths {
-            let image = image::open(image_path)
-                .map_err(|e| replay_error(image_path, format!("cannot decode: {e}")))?
-                .into_luma8();
+            let image = match image::open(image_path) {
+                Ok(image) => image.into_luma8(),
+                Err(e) => {
+                    log::warn!(
+                        "replay: {} cannot be decoded ({e}); it is skipped as a corrupt frame",
+                        image_path.display()
+                    );
+                    frames.push(Slot::Corrupt(image_path.clone()));
+                    continue;
+                }
+            };
             let wanted = *format.get_or_insert(FrameFormat {
                 width: image.width(),
                 height: image.height(),
@@ -209,17 +228,26 @@ impl ReplaySource {
                     ),
                 ));
             }
-            frames.push(image.into_raw());
+            frames.push(Slot::Frame(image.into_raw()));
         }
-        let format = format.ok_or_else(|| replay_error(path, "no images"))?;
+        let corrupt = frames
+            .iter()
+            .filter(|f| matches!(f, Slot::Corrupt(_)))
+            .count();
+        let Some(format) = format.filter(|_| corrupt < frames.len()) else {
+            return Err(replay_error(
+                path,
+                format!("none of its {} images can be decoded", frames.len()),
+            ));
+        };
         log::info!(
-            "replay: {} images from {} at {}x{}",
+            "replay: {} images from {} at {}x{} ({corrupt} corrupt)",
             frames.len(),
             path.display(),
             format.width,
             format.height
         );
-        Self::from_frames(path, format, frames, options)
+        Self::from_slots(path, format, frames, options)
     }
 
     /// A source over frames already in memory (each `width * height` bytes); `origin` names
@@ -228,6 +256,16 @@ impl ReplaySource {
         origin: &Path,
         format: FrameFormat,
         frames: Vec<Vec<u8>>,
+        options: ReplayOptions,
+    ) -> Result<Self, SourceError> {
+        let slots = frames.into_iter().map(Slot::Frame).collect();
+        Self::from_slots(origin, format, slots, options)
+    }
+
+    fn from_slots(
+        origin: &Path,
+        format: FrameFormat,
+        frames: Vec<Slot>,
         options: ReplayOptions,
     ) -> Result<Self, SourceError> {
         if format.width == 0 || format.height == 0 {
@@ -239,15 +277,20 @@ impl ReplaySource {
         if frames.is_empty() {
             return Err(replay_error(origin, "no frames"));
         }
-        if let Some(bad) = frames
+        let wrong_size = frames
             .iter()
-            .position(|frame| frame.len() != format.pixel_count())
-        {
+            .enumerate()
+            .find_map(|(index, slot)| match slot {
+                Slot::Frame(frame) if frame.len() != format.pixel_count() => {
+                    Some((index, frame.len()))
+                }
+                _ => None,
+            });
+        if let Some((bad, len)) = wrong_size {
             return Err(replay_error(
                 origin,
                 format!(
-                    "frame {bad} has {} bytes, {}x{} needs {}",
-                    frames[bad].len(),
+                    "frame {bad} has {len} bytes, {}x{} needs {}",
                     format.width,
                     format.height,
                     format.pixel_count()
@@ -277,9 +320,17 @@ impl ReplaySource {
         })
     }
 
-    /// Number of distinct images.
+    /// Number of distinct images, corrupt ones included.
     pub fn len(&self) -> usize {
         self.frames.len()
+    }
+
+    /// Number of images that could not be decoded (each served as a corrupt frame).
+    pub fn corrupt_count(&self) -> usize {
+        self.frames
+            .iter()
+            .filter(|f| matches!(f, Slot::Corrupt(_)))
+            .count()
     }
 
     pub fn is_empty(&self) -> bool {
@@ -344,11 +395,18 @@ impl FrameSource for ReplaySource {
             ));
         }
         self.wait_for_schedule();
-        into.pixels_mut()
-            .copy_from_slice(&self.frames[self.next_index]);
-        into.set_capture_time(monotonic_now_ns(), Instant::now());
+        let slot = &self.frames[self.next_index];
         self.next_index += 1;
-        Ok(())
+        match slot {
+            Slot::Frame(pixels) => {
+                into.pixels_mut().copy_from_slice(pixels);
+                into.set_capture_time(monotonic_now_ns(), Instant::now());
+                Ok(())
+            }
+            Slot::Corrupt(path) => Err(SourceError::CorruptFrame {
+                reason: format!("replay: {} cannot be decoded", path.display()),
+            }),
+        }
     }
 
     fn restart(&mut self) -> Result<(), SourceError> {
@@ -517,11 +575,39 @@ mod tests {
     }
 
     #[test]
-    fn undecodable_image_is_refused_with_its_name() {
+    fn undecodable_image_is_served_as_a_corrupt_frame_in_its_turn() {
+        let dir = tempfile::tempdir().unwrap();
+        write_gray_png(&dir.path().join("a.png"), 4, 2, 10);
+        std::fs::write(dir.path().join("b.jpg"), b"not a jpeg").unwrap();
+        write_gray_png(&dir.path().join("c.png"), 4, 2, 30);
+        let options = ReplayOptions {
+            rate_hz: None,
+            looping: false,
+            ..ReplayOptions::default()
+        };
+        let mut source = ReplaySource::open(dir.path(), options).unwrap();
+        assert_eq!((source.len(), source.corrupt_count()), (3, 1));
+        let mut frame = GrayFrame::new(source.format());
+        source.next_frame(&mut frame).unwrap();
+        assert_eq!(frame.pixels()[0], 10);
+        let error = source.next_frame(&mut frame).unwrap_err();
+        assert!(matches!(error, SourceError::CorruptFrame { .. }), "{error}");
+        assert!(!error.needs_restart());
+        assert!(error.to_string().contains("b.jpg"), "{error}");
+        source.next_frame(&mut frame).unwrap();
+        assert_eq!(frame.pixels()[0], 30);
+        assert!(matches!(
+            source.next_frame(&mut frame),
+            Err(SourceError::EndOfStream)
+        ));
+    }
+
+    #[test]
+    fn folder_without_a_decodable_image_is_refused() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("broken.jpg"), b"not a jpeg").unwrap();
         let error = ReplaySource::open(dir.path(), ReplayOptions::default()).unwrap_err();
-        assert!(error.to_string().contains("broken.jpg"), "{error}");
+        assert!(error.to_string().contains("can be decoded"), "{error}");
     }
 
     #[test]

@@ -413,8 +413,17 @@ pub fn assemble_map(
         params: BuildParams {
             model_name: "hfloc-benches synthetic".into(),
             model_xxh3: 0,
+            global_model_xxh3: 0,
             input_width: spec.input_width,
             input_height: spec.input_height,
+            global_input_width: spec.input_width,
+            global_input_height: spec.input_height,
+            detector: hfloc_map::map::DetectorParams {
+                nms_radius: 4,
+                max_keypoints: 2000,
+                threshold: 0.005,
+                border: 4,
+            },
             local_desc_dim: spec.dim as u32,
             global_desc_dim: global_dim as u32,
             reduced_global_dim: reduced as u32,

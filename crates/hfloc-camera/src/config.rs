@@ -676,7 +676,7 @@ target = "stdout"
     fn malformed_intrinsics_line_is_explained() {
         let (key, message) = key_of(&VALID.replace("500 500 320 240", "500 500 320"));
         assert_eq!(key, "intrinsics.cameras_txt_line");
-        assert!(message.contains("PINHOLE takes 4 parameters"), "{message}");
+        assert!(message.contains("expected 4 for PINHOLE"), "{message}");
     }
 
     #[test]

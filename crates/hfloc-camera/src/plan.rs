@@ -23,95 +23,67 @@ pub struct CameraIntrinsics {
     pub params: Vec<f64>,
 }
 
-/// Models the localizer implements, with their parameter counts.
-const CAMERA_MODELS: [(&str, usize); 5] = [
-    ("SIMPLE_PINHOLE", 3),
-    ("PINHOLE", 4),
-    ("SIMPLE_RADIAL", 4),
-    ("RADIAL", 5),
-    ("OPENCV", 8),
-];
-
 impl CameraIntrinsics {
-    /// Parses one `cameras.txt` line; the error says which field is wrong.
+    /// Parses one `cameras.txt` line (with `hfloc_map::colmap`'s parser, the only one); the
+    /// error says which field is wrong.
     pub fn parse_line(line: &str) -> Result<Self, String> {
-        let fields: Vec<&str> = line.split_whitespace().collect();
-        let [id, model, width, height, params @ ..] = fields.as_slice() else {
-            return Err(format!(
-                "`{line}` needs CAMERA_ID MODEL WIDTH HEIGHT PARAMS..."
-            ));
-        };
-        let camera_id = id
-            .parse()
-            .map_err(|_| format!("camera id `{id}` is not a number"))?;
-        let width: u32 = width
-            .parse()
-            .map_err(|_| format!("width `{width}` is not a number"))?;
-        let height: u32 = height
-            .parse()
-            .map_err(|_| format!("height `{height}` is not a number"))?;
-        if width == 0 || height == 0 {
-            return Err(format!("size {width}x{height} is empty"));
-        }
-        let Some(&(_, expected)) = CAMERA_MODELS.iter().find(|(name, _)| name == model) else {
-            let known: Vec<&str> = CAMERA_MODELS.iter().map(|(name, _)| *name).collect();
-            return Err(format!(
-                "camera model `{model}` is not one of {}",
-                known.join(", ")
-            ));
-        };
-        if params.len() != expected {
-            return Err(format!(
-                "{model} takes {expected} parameters, the line has {}",
-                params.len()
-            ));
-        }
-        let params = params
-            .iter()
-            .map(|p| {
-                p.parse::<f64>()
-                    .ok()
-                    .filter(|v| v.is_finite())
-                    .ok_or_else(|| format!("parameter `{p}` is not a number"))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(Self {
-            camera_id,
-            model: (*model).to_owned(),
-            width,
-            height,
-            params,
-        })
+        let camera =
+            hfloc_map::colmap::parse_camera_line(line, Path::new("intrinsics.cameras_txt_line"), 1)
+                .map_err(|e| e.to_string())?;
+        Self::localizable(camera).map_err(|e| format!("`{line}`: {e}"))
     }
 
     /// Reads a COLMAP `cameras.txt`: its only camera, or the one with `camera_id`.
     pub fn from_cameras_file(path: &Path, camera_id: Option<u32>) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-        let mut cameras = Vec::new();
-        for (index, line) in text.lines().enumerate() {
-            let line = line.trim();
-            if line.is_empty() || line.starts_with('#') {
-                continue;
-            }
-            let camera = Self::parse_line(line)
-                .map_err(|e| format!("{} line {}: {e}", path.display(), index + 1))?;
-            cameras.push(camera);
-        }
-        match camera_id {
-            Some(id) => cameras
-                .into_iter()
-                .find(|c| c.camera_id == id)
-                .ok_or_else(|| format!("{} has no camera {id}", path.display())),
-            None if cameras.len() == 1 => cameras
-                .pop()
-                .ok_or_else(|| format!("{} has no camera", path.display())),
-            None => Err(format!(
-                "{} has {} cameras; set intrinsics.camera_id to choose one",
-                path.display(),
-                cameras.len()
+        let camera =
+            hfloc_map::colmap::read_camera(path, camera_id).map_err(|e| match camera_id {
+                None if matches!(e, hfloc_map::ColmapError::CameraChoice { .. }) => {
+                    format!("{e} (set intrinsics.camera_id)")
+                }
+                _ => e.to_string(),
+            })?;
+        Self::localizable(camera).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    fn localizable(camera: hfloc_map::ColmapCamera) -> Result<Self, String> {
+        match camera.model_info() {
+            Some(info) if info.is_localizable() => Ok(Self {
+                camera_id: camera.id,
+                model: camera.model,
+                width: camera.width,
+                height: camera.height,
+                params: camera.params,
+            }),
+            _ => Err(format!(
+                "camera model {} is not one the localizer projects with",
+                camera.model
             )),
         }
+    }
+
+    /// Whether these intrinsics describe frames of `width x height`: the same size, or the
+    /// same aspect ratio (within 1 %), when scaling them is exact
+    /// (`hfloc_core::camera::Camera::resized_to`). Another aspect ratio means another crop
+    /// or sensor mode, which no scaling fixes: refused, so no run localizes with wrong
+    /// intrinsics.
+    pub fn check_fits(&self, width: u32, height: u32) -> Result<(), String> {
+        if (self.width, self.height) == (width, height) {
+            return Ok(());
+        }
+        let ours = f64::from(self.width) / f64::from(self.height);
+        let theirs = f64::from(width) / f64::from(height.max(1));
+        if (ours / theirs - 1.0).abs() <= 0.01 {
+            log::info!(
+                "scaling the {}x{} intrinsics to the {width}x{height} frames",
+                self.width,
+                self.height
+            );
+            return Ok(());
+        }
+        Err(format!(
+            "intrinsics are for {}x{} (aspect {ours:.3}) but the frames are {width}x{height} (aspect {theirs:.3}); scaling cannot fix another aspect ratio: calibrate at this size, or replay at a size of the intrinsics' aspect",
+            self.width, self.height
+        ))
     }
 
     /// The `cameras.txt` line.
@@ -322,15 +294,9 @@ impl RunPlan {
             SourceSpec::V4l2(device) => (open_v4l2(&config, Some(device))?, configured),
         };
         let frame_format = source.format();
-        if !same_aspect(&intrinsics, frame_format) {
-            log::warn!(
-                "intrinsics are for {}x{}, frames are {}x{}: the aspect ratio differs",
-                intrinsics.width,
-                intrinsics.height,
-                frame_format.width,
-                frame_format.height
-            );
-        }
+        intrinsics
+            .check_fits(frame_format.width, frame_format.height)
+            .map_err(PlanError::Intrinsics)?;
         let sink = open_sink(&config.sink.target)?;
         let loop_config = LoopConfig::from_runtime(&config.runtime);
         Ok(Self {
@@ -352,12 +318,6 @@ impl RunPlan {
         }
         pin_current_thread(&self.config.runtime.pin_cores)
     }
-}
-
-fn same_aspect(intrinsics: &CameraIntrinsics, format: FrameFormat) -> bool {
-    let a = f64::from(intrinsics.width) / f64::from(intrinsics.height);
-    let b = f64::from(format.width) / f64::from(format.height.max(1));
-    (a / b - 1.0).abs() <= 0.01
 }
 
 #[cfg(feature = "v4l2")]
@@ -402,11 +362,12 @@ mod tests {
     #[test]
     fn bad_cameras_txt_lines_say_what_is_wrong() {
         let error = |line| CameraIntrinsics::parse_line(line).unwrap_err();
-        assert!(error("1 PINHOLE 640").contains("needs CAMERA_ID"));
-        assert!(error("1 FISHEYE 640 480 1 2 3").contains("not one of"));
-        assert!(error("1 PINHOLE 640 480 1 2 3").contains("takes 4 parameters"));
-        assert!(error("1 PINHOLE 640 480 1 2 3 x").contains("`x`"));
-        assert!(error("1 PINHOLE 0 480 1 2 3 4").contains("empty"));
+        assert!(error("1 PINHOLE 640").contains("CAMERA_ID MODEL WIDTH HEIGHT"));
+        assert!(error("1 FISHEYE 640 480 1 2 3").contains("unknown camera model FISHEYE"));
+        assert!(error("1 PINHOLE 640 480 1 2 3").contains("expected 4 for PINHOLE"));
+        assert!(error("1 PINHOLE 640 480 1 2 3 x").contains("\"x\""));
+        assert!(error("1 PINHOLE 0 480 1 2 3 4").contains("WIDTH"));
+        assert!(error("1 FOV 640 480 1 2 3 4 5").contains("not one the localizer"));
     }
 
     #[test]
@@ -439,6 +400,18 @@ mod tests {
                 .unwrap()
                 .model,
             "SIMPLE_PINHOLE"
+        );
+    }
+
+    #[test]
+    fn intrinsics_fit_frames_of_their_aspect_and_refuse_another() {
+        let intrinsics = CameraIntrinsics::parse_line("1 PINHOLE 640 480 500 500 320 240").unwrap();
+        assert!(intrinsics.check_fits(640, 480).is_ok());
+        assert!(intrinsics.check_fits(320, 240).is_ok());
+        let error = intrinsics.check_fits(1024, 683).unwrap_err();
+        assert!(
+            error.contains("640x480") && error.contains("1024x683"),
+            "{error}"
         );
     }
 

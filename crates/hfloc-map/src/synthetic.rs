@@ -4,7 +4,9 @@
 
 use half::f16;
 
-use crate::map::{BuildParams, DescriptorEncoding, MapCamera, MapData, MapImage, ObsDescriptors};
+use crate::map::{
+    BuildParams, DescriptorEncoding, DetectorParams, MapCamera, MapData, MapImage, ObsDescriptors,
+};
 
 /// Shape of a synthetic map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -234,8 +236,17 @@ pub fn synthetic_map(spec: &SyntheticSpec) -> MapData {
         params: BuildParams {
             model_name: "synthetic-hfnet.onnx".into(),
             model_xxh3: spec.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            global_model_xxh3: 0,
             input_width: 640,
             input_height: 480,
+            global_input_width: 640,
+            global_input_height: 480,
+            detector: DetectorParams {
+                nms_radius: 4,
+                max_keypoints: 2000,
+                threshold: 0.005,
+                border: 4,
+            },
             local_desc_dim: spec.local_desc_dim,
             global_desc_dim: spec.global_desc_dim,
             reduced_global_dim: spec.reduced_global_dim,

@@ -69,13 +69,24 @@ fn unknown_version_is_refused_naming_found_and_supported() {
             err,
             MapError::UnsupportedVersion {
                 found: 7,
-                supported: 1
+                supported: 2
             }
         ),
         "{err}"
     );
     let message = err.to_string();
-    assert!(message.contains('7') && message.contains('1'), "{message}");
+    assert!(message.contains('7') && message.contains('2'), "{message}");
+}
+
+#[test]
+fn version_1_map_is_refused_with_a_rebuild_hint() {
+    let (dir, mut bytes) = small_file_bytes();
+    bytes[8..12].copy_from_slice(&1u32.to_le_bytes());
+    let message = open_damaged(&dir, &bytes, OpenOptions::default()).to_string();
+    assert!(
+        message.contains("version 1") && message.contains("hfmap build"),
+        "{message}"
+    );
 }
 
 #[test]

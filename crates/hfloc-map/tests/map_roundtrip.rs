@@ -21,6 +21,15 @@ fn assert_view_matches(view: &MapView<'_>, data: &MapData) {
     assert_eq!(params.model_xxh3(), data.params.model_xxh3);
     assert_eq!(params.input_width(), data.params.input_width);
     assert_eq!(params.input_height(), data.params.input_height);
+    assert_eq!(params.global_model_xxh3(), data.params.global_model_xxh3);
+    assert_eq!(
+        (params.global_input_width(), params.global_input_height()),
+        (
+            data.params.global_input_width,
+            data.params.global_input_height
+        )
+    );
+    assert_eq!(params.detector(), data.params.detector);
     assert_eq!(params.local_desc_dim(), data.params.local_desc_dim);
     assert_eq!(params.global_desc_dim(), data.params.global_desc_dim);
     assert_eq!(params.reduced_global_dim(), data.params.reduced_global_dim);

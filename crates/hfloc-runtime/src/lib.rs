@@ -7,3 +7,4 @@
 
 pub mod localizer;
 pub mod processor;
+pub mod settings;

@@ -76,8 +76,17 @@ fn synthetic_map(width: u32, height: u32, dim: usize, global_dim: usize) -> MapD
         params: BuildParams {
             model_name: "synthetic".into(),
             model_xxh3: 0,
+            global_model_xxh3: 0,
             input_width: width,
             input_height: height,
+            global_input_width: width,
+            global_input_height: height,
+            detector: hfloc_map::map::DetectorParams {
+                nms_radius: 4,
+                max_keypoints: 2000,
+                threshold: 0.005,
+                border: 4,
+            },
             local_desc_dim: dim as u32,
             global_desc_dim: global_dim as u32,
             reduced_global_dim: k as u32,

@@ -2,13 +2,17 @@
 //! and runs the camera loop.
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
+use hfloc_camera::CameraIntrinsics;
 use hfloc_core::camera::Camera;
+use hfloc_map::atomic::write_atomically;
 use hfloc_map::{Map, colmap};
-use hfloc_net::{DetectorConfig, FeatureExtractor, ModelConfig, ModelSet, load_gray};
+use hfloc_net::load_gray;
 use hfloc_runtime::localizer::{LocalizeStatus, Localizer, LocalizerConfig, StageTimings};
+use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, ModelArgs};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -26,6 +30,10 @@ enum Command {
     /// Extract keypoints, local and global descriptors from images and print counts and timings.
     Features(FeaturesArgs),
     /// Localize images against a map image; writes `NAME QW QX QY QZ TX TY TZ` per image.
+    /// Exit status: 0 every image was read and processed (the summary counts those not
+    /// localized); 3 some images failed (unreadable, or a size the camera does not fit; each
+    /// named on stderr), the others' poses are written; 1 nothing could run (map, model,
+    /// camera or output; no poses file is written).
     Localize(LocalizeArgs),
     /// The device loop: capture (V4L2 or replay), localize within the frame budget, stream poses.
     Run(RunArgs),
@@ -54,67 +62,22 @@ struct RunArgs {
     /// Frame arena reserved for inference, in MiB (keeps tract off the system allocator).
     #[arg(long, default_value_t = 512)]
     arena_mib: usize,
-}
-
-/// Model selection shared by every subcommand that runs a network.
-#[derive(Debug, Args)]
-struct ModelArgs {
-    /// HF-Net ONNX model, or the local-feature model of the two-network configuration.
+    /// Run even if the model files are not the ones the map was built with.
     #[arg(long)]
-    model: PathBuf,
-    /// Global-descriptor ONNX model (two-network configuration).
-    #[arg(long)]
-    global_model: Option<PathBuf>,
-    /// Network input width and height in pixels (multiples of 8).
-    #[arg(long, default_value_t = 640)]
-    width: usize,
-    #[arg(long, default_value_t = 480)]
-    height: usize,
-    /// Inference threads.
-    #[arg(long, default_value_t = 1)]
-    threads: usize,
-    /// Keypoints kept per image after NMS.
-    #[arg(long, default_value_t = 2000)]
-    max_keypoints: usize,
-    /// NMS radius in network pixels.
-    #[arg(long, default_value_t = 4)]
-    nms_radius: usize,
-    /// Minimum keypoint score.
-    #[arg(long, default_value_t = 0.005)]
-    threshold: f32,
-}
-
-impl ModelArgs {
-    fn extractor(&self) -> Result<FeatureExtractor> {
-        self.extractor_at(self.width, self.height)
-    }
-
-    /// Both models of a set run at the same input size (the map records one).
-    fn extractor_at(&self, width: usize, height: usize) -> Result<FeatureExtractor> {
-        let config = ModelConfig {
-            height,
-            width,
-            threads: self.threads,
-        };
-        let models = ModelSet::load(
-            &self.model,
-            &config,
-            self.global_model.as_deref().map(|p| (p, &config)),
-        )?;
-        let detector = DetectorConfig {
-            nms_radius: self.nms_radius,
-            max_keypoints: self.max_keypoints,
-            threshold: self.threshold,
-            ..DetectorConfig::default()
-        };
-        Ok(FeatureExtractor::new(models, detector)?)
-    }
+    allow_model_mismatch: bool,
 }
 
 #[derive(Debug, Args)]
 struct FeaturesArgs {
     #[command(flatten)]
     model: ModelArgs,
+    #[command(flatten)]
+    sizes: InputSizeArgs,
+    #[command(flatten)]
+    detector: DetectorArgs,
+    /// Inference threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
     /// Images (JPEG or PNG).
     #[arg(long = "image", required = true, num_args = 1..)]
     images: Vec<PathBuf>,
@@ -125,11 +88,20 @@ struct FeaturesArgs {
 
 #[derive(Debug, Args)]
 struct LocalizeArgs {
-    /// Map image built by `hfmap build` with the same model(s).
+    /// Map image built by `hfmap build` with the same model(s); the input sizes and the
+    /// detector settings are the map's.
     #[arg(long)]
     map: PathBuf,
     #[command(flatten)]
     model: ModelArgs,
+    #[command(flatten)]
+    detector: DetectorArgs,
+    /// Run even if the model files are not the ones the map was built with.
+    #[arg(long)]
+    allow_model_mismatch: bool,
+    /// Inference threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
     /// COLMAP `cameras.txt` with the query camera.
     #[arg(long)]
     camera: PathBuf,
@@ -156,13 +128,21 @@ struct LocalizeArgs {
     min_inliers: usize,
 }
 
-fn main() -> Result<()> {
+/// `hfloc localize`'s exit status when some images could not be read or processed (1 is
+/// any error that stops the command, 2 a usage error).
+const EXIT_SOME_IMAGES_FAILED: u8 = 3;
+
+fn main() -> ExitCode {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
-    match Cli::parse().command {
-        Command::Features(args) => features(&args),
+    let result = match Cli::parse().command {
+        Command::Features(args) => features(&args).map(|()| ExitCode::SUCCESS),
         Command::Localize(args) => localize(&args),
-        Command::Run(args) => run(&args),
-    }
+        Command::Run(args) => run(&args).map(|()| ExitCode::SUCCESS),
+    };
+    result.unwrap_or_else(|error| {
+        eprintln!("Error: {error:?}");
+        ExitCode::FAILURE
+    })
 }
 
 /// The frame arena: inference scopes allocate from a region reserved in `hfloc run`.
@@ -204,17 +184,20 @@ fn run(args: &RunArgs) -> Result<()> {
             map_path.display()
         );
     }
-    let net_config = ModelConfig {
-        height: height as usize,
-        width: width as usize,
-        threads: plan.config.runtime.threads,
+    let files = ModelArgs {
+        model: model.path.clone(),
+        global_model: model.global_path.clone(),
     };
-    let models = ModelSet::load(
-        &model.path,
-        &net_config,
-        model.global_path.as_deref().map(|p| (p, &net_config)),
-    )?;
-    let extractor = FeatureExtractor::new(models, DetectorConfig::default())?;
+    let extractor = files
+        .settings_for_map(
+            params,
+            &InputSizeArgs::default(),
+            &DetectorArgs::default(),
+            args.allow_model_mismatch,
+        )
+        .with_context(|| format!("map {}", map_path.display()))?
+        .with_threads(plan.config.runtime.threads)
+        .load()?;
     let localizer_config = LocalizerConfig {
         temporal_prior: true,
         ..LocalizerConfig::default()
@@ -222,10 +205,12 @@ fn run(args: &RunArgs) -> Result<()> {
     let localizer = Localizer::new(map, extractor, localizer_config)
         .with_context(|| format!("map {}", map_path.display()))?;
 
-    let i = &plan.intrinsics;
-    let camera = Camera::from_colmap(&i.model, i.width, i.height, &i.params)
-        .and_then(|c| c.resized_to(plan.frame_format.width, plan.frame_format.height))
-        .context("camera intrinsics")?;
+    let camera = camera_for(
+        &plan.intrinsics,
+        plan.frame_format.width as usize,
+        plan.frame_format.height as usize,
+    )
+    .context("camera intrinsics")?;
     let mut processor = hfloc_runtime::processor::LocalizingProcessor::new(localizer, camera);
 
     let stop = Arc::new(AtomicBool::new(false));
@@ -239,7 +224,7 @@ fn run(args: &RunArgs) -> Result<()> {
         plan.max_frames,
     )?;
     log::info!(
-        "{:?} after {} frames in {:.1} s: {:.1} Hz achieved, {} localized ({} via the temporal prior), {} dropped, {} skipped, latency p50 {} us p99 {} us",
+        "{:?} after {} frames in {:.1} s: {:.1} Hz achieved, {} localized ({} via the temporal prior), {} dropped, {} skipped, {} corrupt, latency p50 {} us p99 {} us",
         report.end,
         report.frames_captured,
         report.elapsed.as_secs_f64(),
@@ -248,6 +233,7 @@ fn run(args: &RunArgs) -> Result<()> {
         report.prior_hits,
         report.frames_dropped,
         report.frames_skipped,
+        report.corrupt_frames,
         report.latency.p50_us,
         report.latency.p99_us
     );
@@ -259,26 +245,7 @@ fn run(args: &RunArgs) -> Result<()> {
     Ok(())
 }
 
-fn query_camera(path: &std::path::Path, id: Option<u32>) -> Result<Camera> {
-    let cameras = colmap::read_cameras_txt(path)?;
-    let camera = match (id, cameras.len()) {
-        (Some(id), _) => cameras
-            .get(&id)
-            .with_context(|| format!("{}: no camera with id {id}", path.display()))?,
-        (None, 1) => cameras
-            .values()
-            .next()
-            .with_context(|| format!("{}: no camera", path.display()))?,
-        (None, 0) => bail!("{}: lists no camera", path.display()),
-        (None, n) => bail!(
-            "{}: lists {n} cameras; choose one with --camera-id",
-            path.display()
-        ),
-    };
-    Camera::from_colmap(&camera.model, camera.width, camera.height, &camera.params)
-        .with_context(|| format!("{}: camera {}", path.display(), camera.id))
-}
-
+/// Names to localize: the `--list` file's, or every image in `--images`, sorted.
 fn image_names(args: &LocalizeArgs) -> Result<Vec<String>> {
     if let Some(list) = &args.list {
         return Ok(colmap::read_name_list(list)?);
@@ -298,15 +265,35 @@ fn image_names(args: &LocalizeArgs) -> Result<Vec<String>> {
     Ok(names)
 }
 
-fn localize(args: &LocalizeArgs) -> Result<()> {
+/// The query camera for an image of `width x height`: the calibration as is, or scaled to
+/// that size when the aspect ratio is the same; another aspect ratio is refused.
+fn camera_for(intrinsics: &CameraIntrinsics, width: usize, height: usize) -> Result<Camera> {
+    let (w, h) = (u32::try_from(width)?, u32::try_from(height)?);
+    intrinsics.check_fits(w, h).map_err(anyhow::Error::msg)?;
+    Ok(Camera::from_colmap(
+        &intrinsics.model,
+        intrinsics.width,
+        intrinsics.height,
+        &intrinsics.params,
+    )
+    .and_then(|c| c.resized_to(w, h))?)
+}
+
+fn localize(args: &LocalizeArgs) -> Result<ExitCode> {
     let map_file =
         Map::open(&args.map).with_context(|| format!("opening map {}", args.map.display()))?;
     let map = map_file.view();
-    let params = map.params();
-    let extractor = args.model.extractor_at(
-        params.input_width() as usize,
-        params.input_height() as usize,
-    )?;
+    let extractor = args
+        .model
+        .settings_for_map(
+            map.params(),
+            &InputSizeArgs::default(),
+            &args.detector,
+            args.allow_model_mismatch,
+        )
+        .with_context(|| format!("map {}", args.map.display()))?
+        .with_threads(args.threads)
+        .load()?;
     let config = LocalizerConfig {
         num_priors: args.num_priors,
         ransac: hfloc_core::ransac::PnpRansacConfig {
@@ -318,26 +305,36 @@ fn localize(args: &LocalizeArgs) -> Result<()> {
     };
     let mut localizer = Localizer::new(map, extractor, config)
         .with_context(|| format!("map {}", args.map.display()))?;
-    let camera = query_camera(&args.camera, args.camera_id)?;
+    let intrinsics = CameraIntrinsics::from_cameras_file(&args.camera, args.camera_id)
+        .map_err(anyhow::Error::msg)
+        .context("query camera (--camera, --camera-id)")?;
     let names = image_names(args)?;
     let mut lines = String::new();
     let mut timings = Vec::with_capacity(names.len());
-    let mut localized = 0;
+    let (mut localized, mut failed) = (0, Vec::new());
     for name in &names {
         let path = args.images.join(name);
-        if !path.is_file() {
-            bail!("query image {} does not exist", path.display());
-        }
-        let image = load_gray(&path)?;
-        let result = localizer
-            .localize(
-                &image.pixels,
-                image.width,
-                image.height,
-                image.width,
-                &camera,
-            )
-            .with_context(|| format!("localizing {}", path.display()))?;
+        // One unreadable image costs its own line, not the batch's.
+        let result = load_gray(&path)
+            .map_err(anyhow::Error::from)
+            .and_then(|image| {
+                let camera = camera_for(&intrinsics, image.width, image.height)?;
+                Ok(localizer.localize(
+                    &image.pixels,
+                    image.width,
+                    image.height,
+                    image.width,
+                    &camera,
+                )?)
+            });
+        let result = match result {
+            Ok(result) => result,
+            Err(error) => {
+                log::error!("{name}: not localized: {error:#}");
+                failed.push(name.as_str());
+                continue;
+            }
+        };
         log::info!(
             "{name}: {} with {} inliers of {} matches (place {}, {} tried), {:.0} ms",
             result.status.name(),
@@ -357,14 +354,20 @@ fn localize(args: &LocalizeArgs) -> Result<()> {
         localized += usize::from(result.status == LocalizeStatus::Localized);
         timings.push(result.timings);
     }
-    write_atomically(&args.out, lines.as_bytes())?;
+    write_atomically(&args.out, lines.as_bytes())
+        .with_context(|| format!("writing the poses to {}", args.out.display()))?;
     eprint!("{}", timing_table(&timings));
     eprintln!(
-        "{localized} of {} images localized; poses in {}",
+        "{localized} of {} images localized, {} failed (unreadable or unusable); poses in {}",
         names.len(),
+        failed.len(),
         args.out.display()
     );
-    Ok(())
+    if failed.is_empty() {
+        return Ok(ExitCode::SUCCESS);
+    }
+    eprintln!("failed: {}", failed.join(", "));
+    Ok(ExitCode::from(EXIT_SOME_IMAGES_FAILED))
 }
 
 /// The paper's timing table: median milliseconds per stage.
@@ -385,33 +388,13 @@ fn timing_table(timings: &[StageTimings]) -> String {
     )
 }
 
-/// Temporary file beside the target, fsync, rename: a crash never leaves a partial file.
-fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(std::path::Path::new("."));
-    let file_name = path
-        .file_name()
-        .with_context(|| format!("{} has no file name", path.display()))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp.{}",
-        file_name.to_string_lossy(),
-        std::process::id()
-    ));
-    let mut file =
-        std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    file.write_all(bytes)?;
-    file.sync_all()?;
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
-}
-
 #[allow(clippy::print_stdout)] // the report is the command's output
 fn features(args: &FeaturesArgs) -> Result<()> {
-    let mut extractor = args.model.extractor()?;
+    let mut extractor = args
+        .model
+        .settings(&args.sizes, &args.detector)?
+        .with_threads(args.threads)
+        .load()?;
     let mut features = extractor.new_features();
     println!(
         "{:<28} {:>9} {:>5} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9}",

@@ -17,15 +17,6 @@ use crate::triangulation::TriangulatedPoint;
 /// Largest PCA output dimension, as in HF-Net (4096 → 1024).
 pub const MAX_PCA_DIM: usize = 1024;
 
-/// Identity of the networks and input size, recorded so the device refuses a mismatched map.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ModelIdentity {
-    pub name: String,
-    pub xxh3: u64,
-    pub input_width: u32,
-    pub input_height: u32,
-}
-
 /// Version string recorded in maps.
 pub fn tool_version() -> String {
     format!("hfmap {}", env!("CARGO_PKG_VERSION"))
@@ -59,7 +50,7 @@ pub fn assemble_map(
     references: &ReferenceSet,
     features: &FeatureSet,
     points: &[TriangulatedPoint],
-    identity: &ModelIdentity,
+    extractor: &BuildParams,
     encoding: DescriptorEncoding,
     max_pca_dim: usize,
 ) -> Result<MapData, BuildError> {
@@ -74,7 +65,7 @@ pub fn assemble_map(
     }
     if features.global_dim == 0 {
         return Err(BuildError::NoGlobalDescriptor {
-            identity: identity.name.clone(),
+            identity: extractor.model_name.clone(),
         });
     }
     let dim = features.dim;
@@ -199,14 +190,10 @@ pub fn assemble_map(
     };
     Ok(MapData {
         params: BuildParams {
-            model_name: identity.name.clone(),
-            model_xxh3: identity.xxh3,
-            input_width: identity.input_width,
-            input_height: identity.input_height,
             local_desc_dim: u32_of("local descriptor dimension", dim)?,
             global_desc_dim: u32_of("global descriptor dimension", features.global_dim)?,
             reduced_global_dim: u32_of("PCA dimension", pca.out_dim)?,
-            tool_version: tool_version(),
+            ..extractor.clone()
         },
         cameras: references.cameras.clone(),
         images,
@@ -288,12 +275,25 @@ mod tests {
         }
     }
 
-    fn identity() -> ModelIdentity {
-        ModelIdentity {
-            name: "m.onnx:0".into(),
-            xxh3: 7,
+    fn identity() -> BuildParams {
+        BuildParams {
+            model_name: "m.onnx:0".into(),
+            model_xxh3: 7,
+            global_model_xxh3: 0,
             input_width: 64,
             input_height: 48,
+            global_input_width: 64,
+            global_input_height: 48,
+            detector: hfloc_map::map::DetectorParams {
+                nms_radius: 4,
+                max_keypoints: 100,
+                threshold: 0.005,
+                border: 4,
+            },
+            local_desc_dim: 0,
+            global_desc_dim: 0,
+            reduced_global_dim: 0,
+            tool_version: tool_version(),
         }
     }
 

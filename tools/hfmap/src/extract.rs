@@ -5,38 +5,16 @@
 //! tract's intra-op threading overheads, and the features are exactly the device's (same
 //! runtime, same pre- and post-processing).
 
-use std::io::Read;
-use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Instant;
 
-use hfloc_net::{
-    DetectorConfig, FeatureExtractor, Features, ModelConfig, ModelSet, NetError,
-    declared_input_size, load_gray,
-};
+use hfloc_net::{FeatureExtractor, Features, load_gray};
+use hfloc_runtime::settings::ExtractorSettings;
 use indicatif::ProgressBar;
 use rayon::prelude::*;
-use xxhash_rust::xxh3::Xxh3Default;
 
 use crate::error::BuildError;
 use crate::input::ReferenceImage;
-
-/// `width`/`height` (`--width/--height`) if given, else the size the ONNX file declares, else
-/// `fallback`; (width, height). Shared by `hfmap build` and `hfmap eval`.
-pub fn input_size(
-    model: &Path,
-    width: Option<usize>,
-    height: Option<usize>,
-    fallback: (usize, usize),
-) -> Result<(usize, usize), NetError> {
-    if let (Some(w), Some(h)) = (width, height) {
-        return Ok((w, h));
-    }
-    let (w, h) = declared_input_size(model)?
-        .map(|(h, w)| (w, h))
-        .unwrap_or(fallback);
-    Ok((width.unwrap_or(w), height.unwrap_or(h)))
-}
 
 /// Features of one reference image.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -77,82 +55,11 @@ impl FeatureSet {
     }
 }
 
-/// Which networks to run and how.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ExtractorSpec {
-    /// HF-Net model, or the local model of the two-network configuration.
-    pub model: PathBuf,
-    pub global_model: Option<PathBuf>,
-    /// Input size of the local model (`threads` is ignored: always 1 per worker).
-    pub local: ModelConfig,
-    pub global: ModelConfig,
-    pub detector: DetectorConfig,
-}
-
-impl ExtractorSpec {
-    /// The spec both `hfmap build` and `hfmap eval` use: each model at its `(width, height)`,
-    /// one tract thread per worker.
-    pub fn new(
-        model: PathBuf,
-        global_model: Option<PathBuf>,
-        local_size: (usize, usize),
-        global_size: (usize, usize),
-        detector: DetectorConfig,
-    ) -> Self {
-        let config = |(width, height): (usize, usize)| ModelConfig {
-            width,
-            height,
-            threads: 1,
-        };
-        Self {
-            model,
-            global_model,
-            local: config(local_size),
-            global: config(global_size),
-            detector,
-        }
-    }
-
-    fn load(&self) -> Result<FeatureExtractor, BuildError> {
-        let single = |c: ModelConfig| ModelConfig { threads: 1, ..c };
-        let (local, global) = (single(self.local), single(self.global));
-        let models = ModelSet::load(
-            &self.model,
-            &local,
-            self.global_model.as_deref().map(|p| (p, &global)),
-        )?;
-        Ok(FeatureExtractor::new(models, self.detector)?)
-    }
-
-    /// xxh3-64 of the model files' bytes (local, then global), recorded in the map.
-    pub fn model_xxh3(&self) -> Result<u64, BuildError> {
-        let mut hasher = Xxh3Default::new();
-        for path in std::iter::once(&self.model).chain(self.global_model.as_ref()) {
-            hash_file(path, &mut hasher)?;
-        }
-        Ok(hasher.digest())
-    }
-}
-
-fn hash_file(path: &Path, hasher: &mut Xxh3Default) -> Result<(), BuildError> {
-    let mut file = std::fs::File::open(path).map_err(|e| BuildError::io(path, e))?;
-    let mut buffer = vec![0u8; 1 << 20];
-    loop {
-        let n = file
-            .read(&mut buffer)
-            .map_err(|e| BuildError::io(path, e))?;
-        if n == 0 {
-            return Ok(());
-        }
-        hasher.update(&buffer[..n]);
-    }
-}
-
 /// What extraction produced, with the identity of the model set that produced it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Extraction {
     pub features: FeatureSet,
-    /// [`ModelSet::identity`] of the networks.
+    /// [`hfloc_net::ModelSet::identity`] of the networks.
     pub model_identity: String,
     pub seconds: f64,
 }
@@ -167,7 +74,7 @@ struct Worker {
 /// source pixels and interpreted with that camera. With `require_global`, a model set without
 /// a global descriptor is refused before any image is processed.
 pub fn extract_all(
-    spec: &ExtractorSpec,
+    spec: &ExtractorSettings,
     images: &[ReferenceImage],
     cameras: &[hfloc_map::map::MapCamera],
     pool: &rayon::ThreadPool,
@@ -176,8 +83,10 @@ pub fn extract_all(
 ) -> Result<Extraction, BuildError> {
     let start = Instant::now();
     // One extractor per worker thread, loaded on that thread.
+    // One tract thread per worker: image-level parallelism uses the cores.
+    let single = spec.clone().with_threads(1);
     let loaded: Vec<Result<Worker, BuildError>> = pool.broadcast(|_| {
-        let extractor = spec.load()?;
+        let extractor = single.load()?;
         let buffer = extractor.new_features();
         Ok(Worker { extractor, buffer })
     });

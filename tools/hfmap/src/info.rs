@@ -49,6 +49,21 @@ pub fn render_info(
         params.input_width(),
         params.input_height()
     );
+    if params.global_model_xxh3() != 0 {
+        let _ = writeln!(
+            out,
+            "global model             xxh3 {:016x}, input {}x{}",
+            params.global_model_xxh3(),
+            params.global_input_width(),
+            params.global_input_height()
+        );
+    }
+    let d = params.detector();
+    let _ = writeln!(
+        out,
+        "detector                 max {} keypoints, NMS radius {}, threshold {}, border {}",
+        d.max_keypoints, d.nms_radius, d.threshold, d.border
+    );
     let _ = writeln!(
         out,
         "descriptors              local D = {} ({}), global G = {} -> k = {} after PCA",

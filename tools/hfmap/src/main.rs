@@ -7,9 +7,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use hfloc_map::map::DescriptorEncoding;
 use hfloc_map::{Map, OpenOptions};
-use hfloc_net::DetectorConfig;
+use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, ModelArgs};
 use hfmap::assemble::MAX_PCA_DIM;
-use hfmap::extract::{ExtractorSpec, input_size};
 use hfmap::info::render_info;
 use hfmap::input::SceneSource;
 use hfmap::pairs::PairParams;
@@ -62,36 +61,15 @@ struct BuildArgs {
     #[arg(long, required_unless_present = "colmap")]
     dataset: Vec<PathBuf>,
 
-    /// HF-Net ONNX model, or the local-feature model of the two-network configuration.
-    #[arg(long)]
-    model: PathBuf,
-    /// Global-descriptor ONNX model (two-network configuration).
-    #[arg(long)]
-    global_model: Option<PathBuf>,
-    /// Network input width (multiple of 8); default: the model's declared size, else 640.
-    #[arg(long)]
-    width: Option<usize>,
-    /// Network input height (multiple of 8); default: the model's declared size, else 480.
-    #[arg(long)]
-    height: Option<usize>,
-    /// Input width of the global model; default: its declared size, else --width.
-    #[arg(long)]
-    global_width: Option<usize>,
-    /// Input height of the global model; default: its declared size, else --height.
-    #[arg(long)]
-    global_height: Option<usize>,
+    #[command(flatten)]
+    model: ModelArgs,
+    #[command(flatten)]
+    sizes: InputSizeArgs,
+    #[command(flatten)]
+    detector: DetectorArgs,
     /// Worker threads; default: every core.
     #[arg(long)]
     threads: Option<usize>,
-    /// Keypoints kept per image after NMS.
-    #[arg(long, default_value_t = DetectorConfig::default().max_keypoints)]
-    max_keypoints: usize,
-    /// NMS radius in network pixels.
-    #[arg(long, default_value_t = DetectorConfig::default().nms_radius)]
-    nms_radius: usize,
-    /// Minimum keypoint score.
-    #[arg(long, default_value_t = DetectorConfig::default().threshold)]
-    keypoint_threshold: f32,
 
     /// Largest angle between viewing directions of a pose pair, degrees.
     #[arg(long, default_value_t = PairParams::default().max_view_angle_deg)]
@@ -179,28 +157,12 @@ fn build(args: &BuildArgs) -> Result<()> {
             .collect::<Result<Vec<_>, _>>()?,
         _ => bail!("give either --colmap <dir> --images <dir>, or one or more --dataset <dir>"),
     };
-    let (width, height) = input_size(&args.model, args.width, args.height, (640, 480))?;
-    let (global_width, global_height) = match &args.global_model {
-        Some(path) => input_size(path, args.global_width, args.global_height, (width, height))?,
-        None => (width, height),
-    };
     let threads = args
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let config = BuildConfig {
         sources,
-        extractor: ExtractorSpec::new(
-            args.model.clone(),
-            args.global_model.clone(),
-            (width, height),
-            (global_width, global_height),
-            DetectorConfig {
-                nms_radius: args.nms_radius,
-                max_keypoints: args.max_keypoints,
-                threshold: args.keypoint_threshold,
-                ..DetectorConfig::default()
-            },
-        ),
+        extractor: args.model.settings(&args.sizes, &args.detector)?,
         threads,
         pairs: PairParams {
             max_view_angle_deg: args.max_view_angle,

@@ -10,9 +10,9 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use crate::assemble::{ModelIdentity, assemble_map, tool_version};
+use crate::assemble::{assemble_map, tool_version};
 use crate::error::BuildError;
-use crate::extract::{ExtractorSpec, extract_all};
+use crate::extract::extract_all;
 use crate::geometry::bearings;
 use crate::input::{SceneSource, load_references};
 use crate::pairs::{PairParams, select_pairs};
@@ -20,12 +20,13 @@ use crate::report::{BuildReport, ImageReport, StageSeconds, report_path, write_r
 use crate::tracks::build_tracks;
 use crate::triangulation::{TriangulationParams, triangulate_tracks};
 use crate::verify::{MatchParams, PairMatches, match_pair};
+use hfloc_runtime::settings::ExtractorSettings;
 
 /// Everything `hfmap build` needs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BuildConfig {
     pub sources: Vec<SceneSource>,
-    pub extractor: ExtractorSpec,
+    pub extractor: ExtractorSettings,
     /// Worker threads (extraction, matching, triangulation).
     pub threads: usize,
     pub pairs: PairParams,
@@ -312,12 +313,13 @@ pub fn build_map(config: &BuildConfig) -> Result<BuildReport, BuildError> {
     // 5. Map.
     let t_write = Instant::now();
     if !config.dry_run {
-        let identity = ModelIdentity {
-            name: extraction.model_identity.clone(),
-            xxh3: config.extractor.model_xxh3()?,
-            input_width: config.extractor.local.width as u32,
-            input_height: config.extractor.local.height as u32,
-        };
+        let identity = config
+            .extractor
+            .build_params(extraction.model_identity.clone(), tool_version())
+            .map_err(|source| BuildError::WriteMap {
+                path: config.out.clone(),
+                source,
+            })?;
         let data = assemble_map(
             &references,
             &features,

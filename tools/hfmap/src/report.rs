@@ -62,24 +62,14 @@ pub fn report_path(map: &Path) -> PathBuf {
     map.with_file_name(name)
 }
 
-/// Writes `report` to `path` through a temporary file and a rename, so a reader never sees a
-/// half-written report.
+/// Writes `report` to `path` atomically, so a reader never sees a half-written report.
 pub fn write_report(path: &Path, report: &BuildReport) -> Result<(), BuildError> {
     let text = toml::to_string_pretty(report).map_err(|e| BuildError::Report {
         path: path.to_path_buf(),
         message: e.to_string(),
     })?;
-    let mut temp_name = path
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_default();
-    temp_name.push(format!(".tmp.{}", std::process::id()));
-    let temp = path.with_file_name(temp_name);
-    std::fs::write(&temp, text).map_err(|e| BuildError::io(&temp, e))?;
-    std::fs::rename(&temp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&temp);
-        BuildError::io(path, e)
-    })
+    hfloc_map::atomic::write_atomically(path, text.as_bytes())
+        .map_err(|e| BuildError::io(&e.path, e.source))
 }
 
 /// Reads a report written by [`write_report`].

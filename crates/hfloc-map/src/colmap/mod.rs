@@ -18,7 +18,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 pub use binary::{read_cameras_bin, read_images_bin, read_points3d_bin, write_model_binary};
-pub use text::{read_cameras_txt, read_images_txt, read_points3d_txt};
+pub use text::{parse_camera_line, read_cameras_txt, read_images_txt, read_points3d_txt};
 
 /// One COLMAP camera model: its numeric id in binary files, its name in text files, and how many
 /// parameters follow it (the binary format does not store the count, so it must be known).
@@ -302,6 +302,33 @@ pub enum ColmapError {
         at: Location,
         problem: Problem,
     },
+    #[error("{}: {problem}", file.display())]
+    CameraChoice { file: PathBuf, problem: String },
+}
+
+/// The camera of a `cameras.txt` a query or a board uses: the one `id` names, or the file's
+/// only camera.
+pub fn read_camera(path: impl AsRef<Path>, id: Option<u32>) -> Result<ColmapCamera, ColmapError> {
+    let path = path.as_ref();
+    let mut cameras = read_cameras_txt(path)?;
+    let choice = |problem: String| ColmapError::CameraChoice {
+        file: path.to_path_buf(),
+        problem,
+    };
+    match id {
+        Some(id) => cameras
+            .remove(&id)
+            .ok_or_else(|| choice(format!("has no camera with id {id}"))),
+        None if cameras.len() == 1 => cameras
+            .pop_first()
+            .map(|(_, camera)| camera)
+            .ok_or_else(|| choice("lists no camera".into())),
+        None if cameras.is_empty() => Err(choice("lists no camera".into())),
+        None => Err(choice(format!(
+            "lists {} cameras; choose one by its id",
+            cameras.len()
+        ))),
+    }
 }
 
 impl ColmapError {

@@ -75,53 +75,79 @@ pub fn read_cameras_txt(
     let content = read_text(path)?;
     let mut cameras = BTreeMap::new();
     for (line, text) in record_lines(&content) {
-        let p = FieldParser { file: path, line };
-        let fields: Vec<&str> = text.split_whitespace().collect();
-        if fields.len() < 4 {
-            return Err(p.error(Problem::WrongFieldCount {
-                what: "camera",
-                expected: "at least 4 (CAMERA_ID MODEL WIDTH HEIGHT PARAMS[])".into(),
-                found: fields.len(),
-            }));
-        }
-        let id = p.id("CAMERA_ID", fields[0])?;
-        let model = camera_model_by_name(fields[1]).ok_or_else(|| {
-            p.error(Problem::UnknownModel {
-                model: fields[1].to_owned(),
-            })
-        })?;
-        let width = p.parse("WIDTH", fields[2], "32-bit unsigned integer")?;
-        let height = p.parse("HEIGHT", fields[3], "32-bit unsigned integer")?;
-        let param_fields = &fields[4..];
-        if param_fields.len() != model.num_params {
-            return Err(p.error(Problem::WrongFieldCount {
-                what: "camera parameters",
-                expected: format!(
-                    "{} for {} ({})",
-                    model.num_params, model.name, model.param_names
-                ),
-                found: param_fields.len(),
-            }));
-        }
-        let params = param_fields
-            .iter()
-            .map(|f| p.real("PARAMS", f))
-            .collect::<Result<Vec<_>, _>>()?;
-        let camera = ColmapCamera {
-            id,
-            model: model.name.to_owned(),
-            width,
-            height,
-            params,
-        };
+        let camera = parse_camera_line(text, path, line)?;
+        let id = camera.id;
         if cameras.insert(id, camera).is_some() {
-            return Err(p.error(Problem::DuplicateId {
-                what: "camera",
-                id: u64::from(id),
-            }));
+            return Err(ColmapError::invalid(
+                path,
+                Location::Line(line),
+                Problem::DuplicateId {
+                    what: "camera",
+                    id: u64::from(id),
+                },
+            ));
         }
     }
     Ok(cameras)
+}
+
+/// Parses one `cameras.txt` record, `CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]` (also what a board
+/// config's `cameras_txt_line` holds); `file` and `line` name it in errors. The one parser of
+/// that line in the workspace.
+pub fn parse_camera_line(
+    text: &str,
+    file: &Path,
+    line: usize,
+) -> Result<ColmapCamera, ColmapError> {
+    let p = FieldParser { file, line };
+    let fields: Vec<&str> = text.split_whitespace().collect();
+    if fields.len() < 4 {
+        return Err(p.error(Problem::WrongFieldCount {
+            what: "camera",
+            expected: "at least 4 (CAMERA_ID MODEL WIDTH HEIGHT PARAMS[])".into(),
+            found: fields.len(),
+        }));
+    }
+    let id = p.id("CAMERA_ID", fields[0])?;
+    let model = camera_model_by_name(fields[1]).ok_or_else(|| {
+        p.error(Problem::UnknownModel {
+            model: fields[1].to_owned(),
+        })
+    })?;
+    let size = |field: &'static str, text: &str| -> Result<u32, ColmapError> {
+        match text.parse::<u32>() {
+            Ok(value) if value > 0 => Ok(value),
+            _ => Err(p.error(Problem::BadNumber {
+                field,
+                text: text.to_owned(),
+                expected: "positive 32-bit integer",
+            })),
+        }
+    };
+    let width = size("WIDTH", fields[2])?;
+    let height = size("HEIGHT", fields[3])?;
+    let param_fields = &fields[4..];
+    if param_fields.len() != model.num_params {
+        return Err(p.error(Problem::WrongFieldCount {
+            what: "camera parameters",
+            expected: format!(
+                "{} for {} ({})",
+                model.num_params, model.name, model.param_names
+            ),
+            found: param_fields.len(),
+        }));
+    }
+    let params = param_fields
+        .iter()
+        .map(|f| p.real("PARAMS", f))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(ColmapCamera {
+        id,
+        model: model.name.to_owned(),
+        width,
+        height,
+        params,
+    })
 }
 
 /// Reads `images.txt`: each record is two lines, `IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`

@@ -65,18 +65,30 @@ impl DescriptorEncoding {
     }
 }
 
-/// What the map was built with; the runtime refuses a map whose model or dimensions differ
-/// from the network it runs, since descriptors from different models are not comparable.
+/// What the map was built with: every extractor setting the map's descriptors depend on, so
+/// the device runs exactly the extractor that built it (`hfloc_runtime::settings` reads them
+/// and refuses other model files). Descriptors from another model, input size or detector are
+/// not comparable with the map's.
 #[derive(Debug, Clone, PartialEq, Archive, Serialize)]
 #[rkyv(derive(Debug))]
 pub struct BuildParams {
-    /// Identity of the feature network, e.g. its ONNX file name.
+    /// Identity of the model set, e.g. `hfnet-fp32.onnx:<hash>` (for people; the checks use
+    /// the hashes).
     pub model_name: String,
-    /// xxh3-64 of the network file's bytes.
+    /// [`crate::model_file_xxh3`] of the HF-Net file, or of the local model of the
+    /// two-network configuration.
     pub model_xxh3: u64,
-    /// Network input size in pixels that keypoints were extracted at.
+    /// [`crate::model_file_xxh3`] of the separate global model; 0 when one network gives
+    /// both descriptors.
+    pub global_model_xxh3: u64,
+    /// Input size in pixels of the (local) model that keypoints were extracted at.
     pub input_width: u32,
     pub input_height: u32,
+    /// Input size of the separate global model (equal to the local size for one network).
+    pub global_input_width: u32,
+    pub global_input_height: u32,
+    /// The keypoint detector's settings.
+    pub detector: DetectorParams,
     /// Local descriptor dimension `D`.
     pub local_desc_dim: u32,
     /// Global descriptor dimension `G` before PCA.
@@ -85,6 +97,20 @@ pub struct BuildParams {
     pub reduced_global_dim: u32,
     /// Version string of the tool that wrote the map.
     pub tool_version: String,
+}
+
+/// Keypoint detection as the map was built (`hfloc_net::DetectorConfig`).
+#[derive(Debug, Clone, Copy, PartialEq, Archive, Serialize)]
+#[rkyv(derive(Debug))]
+pub struct DetectorParams {
+    /// NMS radius in network pixels.
+    pub nms_radius: u32,
+    /// Keypoints kept per image.
+    pub max_keypoints: u32,
+    /// Minimum keypoint score.
+    pub threshold: f32,
+    /// Keypoints closer than this to the border are dropped, network pixels.
+    pub border: u32,
 }
 
 /// Camera intrinsics in COLMAP's convention.
@@ -257,6 +283,7 @@ impl MapData {
                 });
             }
         }
+        check_finite_f32(&[self.params.detector.threshold], "detector threshold")?;
         check_finite_f32(&self.pca_mean, "pca_mean")?;
         check_finite_f32(&self.pca_basis, "pca_basis")?;
         check_finite_f16(&self.global_descriptors, "global_descriptors")?;

@@ -16,7 +16,9 @@ pub enum MapError {
     },
     #[error("not an hfloc map: file starts with {found:?}, expected \"HFLOCMAP\"")]
     WrongMagic { found: Vec<u8> },
-    #[error("map format version {found} is not supported (this build reads version {supported})")]
+    #[error(
+        "map format version {found} is not supported (this build reads version {supported}); rebuild the map with this version's `hfmap build`"
+    )]
     UnsupportedVersion { found: u32, supported: u32 },
     #[error("map header flags {found:#010x} are not supported (this build knows {known:#010x})")]
     UnsupportedFlags { found: u32, known: u32 },
@@ -81,4 +83,13 @@ pub enum MapError {
     TooLarge { estimated: u64, max: u64 },
     #[error("serialising the map failed: {message}")]
     Serialize { message: String },
+}
+
+impl From<crate::atomic::AtomicWriteError> for MapError {
+    fn from(error: crate::atomic::AtomicWriteError) -> Self {
+        MapError::Io {
+            path: error.path,
+            source: error.source,
+        }
+    }
 }

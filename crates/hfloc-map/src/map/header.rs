@@ -3,7 +3,7 @@
 //! | offset | size | field |
 //! |---|---|---|
 //! | 0 | 8 | magic `HFLOCMAP` |
-//! | 8 | 4 | format version (`u32`, currently 1) |
+//! | 8 | 4 | format version (`u32`, currently 2) |
 //! | 12 | 4 | flags (`u32`, none defined: must be 0) |
 //! | 16 | 8 | payload offset (`u64`, = 64) |
 //! | 24 | 8 | payload length (`u64`) |
@@ -17,8 +17,9 @@ use super::MapError;
 
 /// First eight bytes of every map file.
 pub const MAGIC: [u8; 8] = *b"HFLOCMAP";
-/// The only format version this build reads and writes.
-pub const FORMAT_VERSION: u32 = 1;
+/// The only format version this build reads and writes. 2 records every extractor setting
+/// (both models' input sizes and hashes, the detector); a version-1 map must be rebuilt.
+pub const FORMAT_VERSION: u32 = 2;
 /// Header flags this build understands (none yet).
 pub const KNOWN_FLAGS: u32 = 0;
 /// Header size; also where the payload starts.

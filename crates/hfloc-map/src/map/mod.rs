@@ -13,12 +13,13 @@ pub mod header;
 mod view;
 mod write;
 
+pub use crate::atomic::temp_file_prefix;
 pub use data::{
-    ArchivedBuildParams, ArchivedMapCamera, ArchivedMapData, ArchivedMapImage,
-    ArchivedObsDescriptors, AsF16Bits, BuildParams, DescriptorEncoding, MAX_PAYLOAD_LEN, MapCamera,
-    MapData, MapImage, ObsDescriptors,
+    ArchivedBuildParams, ArchivedDetectorParams, ArchivedMapCamera, ArchivedMapData,
+    ArchivedMapImage, ArchivedObsDescriptors, AsF16Bits, BuildParams, DescriptorEncoding,
+    DetectorParams, MAX_PAYLOAD_LEN, MapCamera, MapData, MapImage, ObsDescriptors,
 };
 pub use error::MapError;
 pub use header::Header;
 pub use view::{DescriptorRows, Map, MapStats, MapView, ObservationsView, OpenOptions};
-pub use write::{temp_file_prefix, write_map};
+pub use write::write_map;

@@ -13,7 +13,7 @@ use super::MapError;
 use super::check::{MapShape, check_shape};
 use super::data::{
     ArchivedBuildParams, ArchivedMapCamera, ArchivedMapData, ArchivedMapImage,
-    ArchivedObsDescriptors, DescriptorEncoding,
+    ArchivedObsDescriptors, DescriptorEncoding, DetectorParams,
 };
 use super::header::{HEADER_LEN, Header, PAYLOAD_ALIGN};
 
@@ -244,6 +244,24 @@ impl ArchivedBuildParams {
     }
     pub fn input_height(&self) -> u32 {
         self.input_height.to_native()
+    }
+    pub fn global_model_xxh3(&self) -> u64 {
+        self.global_model_xxh3.to_native()
+    }
+    pub fn global_input_width(&self) -> u32 {
+        self.global_input_width.to_native()
+    }
+    pub fn global_input_height(&self) -> u32 {
+        self.global_input_height.to_native()
+    }
+    /// The detector settings, native.
+    pub fn detector(&self) -> DetectorParams {
+        DetectorParams {
+            nms_radius: self.detector.nms_radius.to_native(),
+            max_keypoints: self.detector.max_keypoints.to_native(),
+            threshold: self.detector.threshold.to_native(),
+            border: self.detector.border.to_native(),
+        }
     }
     pub fn local_desc_dim(&self) -> u32 {
         self.local_desc_dim.to_native()

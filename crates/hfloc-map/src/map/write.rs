@@ -7,10 +7,9 @@
 //! and the directory fsynced. A build interrupted at any point leaves either the old map or a
 //! temporary file with no magic, never a file that looks valid.
 
-use std::fs::{File, OpenOptions as FsOpenOptions};
+use std::fs::File;
 use std::io::{self, BufWriter, Seek, SeekFrom, Write};
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::path::Path;
 
 use rkyv::ser::writer::IoWriter;
 use xxhash_rust::xxh3::Xxh3Default;
@@ -19,17 +18,14 @@ use super::MapError;
 use super::data::MapData;
 use super::header::{HEADER_LEN, Header};
 use super::view::{Map, OpenOptions};
+use crate::atomic::AtomicFile;
+#[cfg(test)]
+use crate::atomic::temp_file_prefix;
 
 /// Writes `data` to `path` atomically (see the module docs), after [`MapData::validate`].
 /// On error the previous file at `path`, if any, is untouched and the temporary file removed.
 pub fn write_map(path: impl AsRef<Path>, data: &MapData) -> Result<(), MapError> {
     write_map_with(path.as_ref(), data, None)
-}
-
-/// Prefix of the temporary files `write_map` creates next to the target, `.<name>.tmp.`; a
-/// crash can leave one behind. They never have a valid header and are safe to delete.
-pub fn temp_file_prefix(target_file_name: &str) -> String {
-    format!(".{target_file_name}.tmp.")
 }
 
 /// A simulated failure, so tests can prove what a failed or interrupted build leaves behind.
@@ -43,72 +39,24 @@ struct Fault {
 
 fn write_map_with(path: &Path, data: &MapData, fault: Option<Fault>) -> Result<(), MapError> {
     data.validate()?;
-    let dir = match path.parent() {
-        Some(parent) if !parent.as_os_str().is_empty() => parent.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let file_name = path
-        .file_name()
-        .and_then(|n| n.to_str())
-        .ok_or_else(|| MapError::Io {
-            path: path.to_path_buf(),
-            source: io::Error::new(
-                io::ErrorKind::InvalidInput,
-                "map path needs a UTF-8 file name",
-            ),
-        })?;
-    let (temp_path, file) = create_temp(&dir, file_name)?;
-    let result =
-        write_and_check(&temp_path, file, data, fault.map(|f| f.fail_after)).and_then(|()| {
-            std::fs::rename(&temp_path, path).map_err(|source| MapError::Io {
-                path: path.to_path_buf(),
-                source,
-            })
-        });
+    let mut temp = AtomicFile::create(path)?;
+    let temp_path = temp.temp_path().to_path_buf();
+    let result = temp
+        .file()
+        .map_err(MapError::from)
+        .and_then(|file| write_and_check(&temp_path, file, data, fault.map(|f| f.fail_after)));
     if let Err(error) = result {
         if fault.is_some_and(|f| f.keep_temp) {
-            return Err(error);
-        }
-        if let Err(remove_error) = std::fs::remove_file(&temp_path) {
-            log::warn!(
-                "could not remove temporary map {}: {remove_error}",
-                temp_path.display()
-            );
+            temp.abandon();
         }
         return Err(error);
     }
-    sync_dir(&dir)
-}
-
-/// Creates a fresh temporary file; names are unique per process and call, and `create_new`
-/// skips stale files left by crashed builds instead of reusing them.
-fn create_temp(dir: &Path, file_name: &str) -> Result<(PathBuf, File), MapError> {
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let prefix = temp_file_prefix(file_name);
-    loop {
-        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-        let temp_path = dir.join(format!("{prefix}{}.{n}", std::process::id()));
-        match FsOpenOptions::new()
-            .read(true)
-            .write(true)
-            .create_new(true)
-            .open(&temp_path)
-        {
-            Ok(file) => return Ok((temp_path, file)),
-            Err(e) if e.kind() == io::ErrorKind::AlreadyExists => continue,
-            Err(source) => {
-                return Err(MapError::Io {
-                    path: temp_path,
-                    source,
-                });
-            }
-        }
-    }
+    Ok(temp.commit()?)
 }
 
 fn write_and_check(
     temp_path: &Path,
-    mut file: File,
+    file: &mut File,
     data: &MapData,
     fail_after: Option<u64>,
 ) -> Result<(), MapError> {
@@ -118,7 +66,7 @@ fn write_and_check(
     };
     file.write_all(&[0u8; HEADER_LEN]).map_err(io)?;
     let mut sink = PayloadSink {
-        inner: BufWriter::with_capacity(1 << 20, &file),
+        inner: BufWriter::with_capacity(1 << 20, &*file),
         hasher: Xxh3Default::new(),
         written: 0,
         fail_after,
@@ -139,8 +87,6 @@ fn write_and_check(
     drop(sink);
     file.seek(SeekFrom::Start(0)).map_err(io)?;
     file.write_all(&header.encode()).map_err(io)?;
-    file.sync_all().map_err(io)?;
-    drop(file);
     // A full read-back costs one pass over data still in the page cache and catches any
     // writer bug before the file replaces a good one.
     Map::open_with(
@@ -150,21 +96,6 @@ fn write_and_check(
         },
     )
     .map(drop)
-}
-
-#[cfg(unix)]
-fn sync_dir(dir: &Path) -> Result<(), MapError> {
-    File::open(dir)
-        .and_then(|d| d.sync_all())
-        .map_err(|source| MapError::Io {
-            path: dir.to_path_buf(),
-            source,
-        })
-}
-
-#[cfg(not(unix))]
-fn sync_dir(_dir: &Path) -> Result<(), MapError> {
-    Ok(())
 }
 
 /// Counts and hashes the payload as it streams to the file, and keeps the first I/O error
@@ -211,6 +142,8 @@ impl<W> PayloadSink<W> {
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
+
+    use std::path::PathBuf;
 
     use super::*;
     use crate::synthetic::{SyntheticSpec, synthetic_map};

@@ -5,12 +5,12 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use hfloc_core::ransac::PnpRansacConfig;
-use hfloc_net::DetectorConfig;
+use hfloc_map::Map;
 use hfloc_runtime::localizer::LocalizerConfig;
+use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, ModelArgs};
 
 use super::night::NightParams;
 use super::{Condition, EvalConfig, find_scenes, run_eval};
-use crate::extract::{ExtractorSpec, input_size};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ConditionArg {
@@ -24,21 +24,19 @@ pub struct EvalArgs {
     /// scenes up to two levels down; repeatable.
     #[arg(long, required = true)]
     pub dataset: Vec<PathBuf>,
-    /// HF-Net ONNX model, or the local-feature model of the two-network configuration.
-    #[arg(long)]
-    pub model: PathBuf,
-    /// Global-descriptor ONNX model (two-network configuration).
-    #[arg(long)]
-    pub global_model: Option<PathBuf>,
-    /// Prebuilt map (one scene only); default: build one per scene into <out>/maps/.
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Prebuilt map (one scene only), whose extractor settings are then used; default: build
+    /// one per scene into <out>/maps/.
     #[arg(long)]
     pub map: Option<PathBuf>,
-    /// Network input width; default: the model's declared size, else 640.
-    #[arg(long)]
-    pub width: Option<usize>,
-    /// Network input height; default: the model's declared size, else 480.
-    #[arg(long)]
-    pub height: Option<usize>,
+    /// With --map: run even if the model files are not the ones the map was built with.
+    #[arg(long, requires = "map")]
+    pub allow_model_mismatch: bool,
+    #[command(flatten)]
+    pub sizes: InputSizeArgs,
+    #[command(flatten)]
+    pub detector: DetectorArgs,
     /// Query conditions, comma-separated: day (as recorded), night (degraded).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "day")]
     pub conditions: Vec<ConditionArg>,
@@ -48,9 +46,6 @@ pub struct EvalArgs {
     /// Name of this method in the tables.
     #[arg(long, default_value = "hfloc")]
     pub method: String,
-    /// Keypoints kept per image after NMS (map and queries).
-    #[arg(long, default_value_t = DetectorConfig::default().max_keypoints)]
-    pub max_keypoints: usize,
     /// Inference threads of the localizer.
     #[arg(long, default_value_t = 1)]
     pub inference_threads: usize,
@@ -86,10 +81,19 @@ pub struct EvalArgs {
 /// Runs `hfmap eval` and logs where the outputs are.
 pub fn run(args: &EvalArgs) -> Result<()> {
     let scenes = find_scenes(&args.dataset)?;
-    let (width, height) = input_size(&args.model, args.width, args.height, (640, 480))?;
-    let (global_width, global_height) = match &args.global_model {
-        Some(path) => input_size(path, None, None, (width, height))?,
-        None => (width, height),
+    let extractor = match &args.map {
+        Some(map) => {
+            let file = Map::open(map).with_context(|| format!("opening map {}", map.display()))?;
+            args.model
+                .settings_for_map(
+                    file.view().params(),
+                    &args.sizes,
+                    &args.detector,
+                    args.allow_model_mismatch,
+                )
+                .with_context(|| format!("map {}", map.display()))?
+        }
+        None => args.model.settings(&args.sizes, &args.detector)?,
     };
     let mut conditions = Vec::new();
     for c in &args.conditions {
@@ -105,16 +109,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let config = EvalConfig {
         scenes,
         map: args.map.clone(),
-        extractor: ExtractorSpec::new(
-            args.model.clone(),
-            args.global_model.clone(),
-            (width, height),
-            (global_width, global_height),
-            DetectorConfig {
-                max_keypoints: args.max_keypoints,
-                ..DetectorConfig::default()
-            },
-        ),
+        extractor,
         inference_threads: args.inference_threads,
         build_threads: args
             .threads

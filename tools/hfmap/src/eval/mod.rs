@@ -24,17 +24,17 @@ use hfloc_core::camera::Camera;
 use hfloc_core::pose::Pose;
 use hfloc_map::map::{DescriptorEncoding, MapView};
 use hfloc_map::{Map, read_model, read_name_list};
-use hfloc_net::{FeatureExtractor, GrayImage, ModelSet, load_gray};
+use hfloc_net::{FeatureExtractor, GrayImage, load_gray};
 use hfloc_runtime::localizer::{Localization, LocalizeStatus, Localizer, LocalizerConfig};
 use image::RgbImage;
 
 use crate::assemble::MAX_PCA_DIM;
-use crate::extract::ExtractorSpec;
 use crate::input::SceneSource;
 use crate::pairs::PairParams;
 use crate::pipeline::{BuildConfig, build_map};
 use crate::triangulation::TriangulationParams;
 use crate::verify::MatchParams;
+use hfloc_runtime::settings::ExtractorSettings;
 
 pub use error::EvalError;
 use figures::{ErrorCurve, MatchLine, draw_cumulative_errors, draw_matches};
@@ -71,7 +71,7 @@ pub struct EvalConfig {
     /// A prebuilt map, only with a single scene; otherwise one is built per scene.
     pub map: Option<PathBuf>,
     /// Models, input sizes and detector, shared by the map build and the localizer.
-    pub extractor: ExtractorSpec,
+    pub extractor: ExtractorSettings,
     /// Inference threads of the localizer (the device's setting).
     pub inference_threads: usize,
     /// Worker threads of the map build.
@@ -207,26 +207,13 @@ impl EvalConfig {
 
     fn extractor(&self) -> Result<FeatureExtractor, EvalError> {
         let spec = &self.extractor;
-        let threads = self.inference_threads.max(1);
-        let local = hfloc_net::ModelConfig {
-            threads,
-            ..spec.local
-        };
-        let global = hfloc_net::ModelConfig {
-            threads,
-            ..spec.global
-        };
-        let net = |source| EvalError::Net {
-            context: format!("loading {}", spec.model.display()),
-            source,
-        };
-        let models = ModelSet::load(
-            &spec.model,
-            &local,
-            spec.global_model.as_deref().map(|p| (p, &global)),
-        )
-        .map_err(net)?;
-        FeatureExtractor::new(models, spec.detector).map_err(net)
+        spec.clone()
+            .with_threads(self.inference_threads.max(1))
+            .load()
+            .map_err(|source| EvalError::Net {
+                context: format!("loading {}", spec.model.display()),
+                source,
+            })
     }
 
     /// Builds the scene's map into `<out>/maps/<scene>.hfmap` with the default parameters.
@@ -340,7 +327,8 @@ pub fn run_eval(config: &EvalConfig) -> Result<EvalOutcome, EvalError> {
         records: &all,
         figures: &figures,
     });
-    std::fs::write(&report, text).map_err(|e| EvalError::io(&report, e))?;
+    hfloc_map::atomic::write_atomically(&report, text.as_bytes())
+        .map_err(|e| EvalError::io(e.path, e.source))?;
     Ok(EvalOutcome {
         records,
         report,

@@ -118,7 +118,8 @@ pub fn render_csv(records: &[QueryRecord]) -> String {
 }
 
 pub fn write_csv(path: &Path, records: &[QueryRecord]) -> Result<(), EvalError> {
-    std::fs::write(path, render_csv(records)).map_err(|e| EvalError::io(path, e))
+    hfloc_map::atomic::write_atomically(path, render_csv(records).as_bytes())
+        .map_err(|e| EvalError::io(e.path, e.source))
 }
 
 /// Splits one CSV line, honouring double quotes (`""` inside quotes is a quote).

@@ -423,6 +423,7 @@ pub fn assemble_map(
                 max_keypoints: 2000,
                 threshold: 0.005,
                 border: 4,
+                subpixel: false,
             },
             local_desc_dim: spec.dim as u32,
             global_desc_dim: global_dim as u32,

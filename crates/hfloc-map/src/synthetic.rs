@@ -246,6 +246,7 @@ pub fn synthetic_map(spec: &SyntheticSpec) -> MapData {
                 max_keypoints: 2000,
                 threshold: 0.005,
                 border: 4,
+                subpixel: false,
             },
             local_desc_dim: spec.local_desc_dim,
             global_desc_dim: spec.global_desc_dim,

@@ -106,6 +106,7 @@ impl ExtractorSettings {
             max_keypoints: d.max_keypoints as usize,
             threshold: d.threshold,
             border: d.border as usize,
+            subpixel: d.subpixel,
         };
         Self::new(model, global_model, local, global, detector)
     }
@@ -156,6 +157,7 @@ impl ExtractorSettings {
                 max_keypoints: size(self.detector.max_keypoints),
                 threshold: self.detector.threshold,
                 border: size(self.detector.border),
+                subpixel: self.detector.subpixel,
             },
             local_desc_dim: 0,
             global_desc_dim: 0,
@@ -276,6 +278,9 @@ mod cli {
         /// Minimum keypoint score [default: the map's, else 0.005].
         #[arg(long)]
         pub keypoint_threshold: Option<f32>,
+        /// Refine keypoints to their 3x3 probability centroid [default: the map's, else off].
+        #[arg(long)]
+        pub subpixel: bool,
     }
 
     impl DetectorArgs {
@@ -301,6 +306,14 @@ mod cli {
             if let Some(v) = self.keypoint_threshold {
                 warn("keypoint-threshold", v.to_string(), d.threshold.to_string());
                 d.threshold = v;
+            }
+            if self.subpixel {
+                warn(
+                    "subpixel",
+                    "on".into(),
+                    if d.subpixel { "on" } else { "off" }.into(),
+                );
+                d.subpixel = true;
             }
             d
         }

@@ -86,6 +86,7 @@ fn synthetic_map(width: u32, height: u32, dim: usize, global_dim: usize) -> MapD
                 max_keypoints: 2000,
                 threshold: 0.005,
                 border: 4,
+                subpixel: false,
             },
             local_desc_dim: dim as u32,
             global_desc_dim: global_dim as u32,

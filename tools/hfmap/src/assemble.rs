@@ -289,6 +289,7 @@ mod tests {
                 max_keypoints: 100,
                 threshold: 0.005,
                 border: 4,
+                subpixel: false,
             },
             local_desc_dim: 0,
             global_desc_dim: 0,

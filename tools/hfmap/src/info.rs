@@ -61,8 +61,8 @@ pub fn render_info(
     let d = params.detector();
     let _ = writeln!(
         out,
-        "detector                 max {} keypoints, NMS radius {}, threshold {}, border {}",
-        d.max_keypoints, d.nms_radius, d.threshold, d.border
+        "detector                 max {} keypoints, NMS radius {}, threshold {}, border {}, sub-pixel {}",
+        d.max_keypoints, d.nms_radius, d.threshold, d.border, d.subpixel
     );
     let _ = writeln!(
         out,

@@ -111,6 +111,8 @@ pub struct DetectorParams {
     pub threshold: f32,
     /// Keypoints closer than this to the border are dropped, network pixels.
     pub border: u32,
+    /// Keypoints refined to their 3x3 probability centroid.
+    pub subpixel: bool,
 }
 
 /// Camera intrinsics in COLMAP's convention.

@@ -261,6 +261,7 @@ impl ArchivedBuildParams {
             max_keypoints: self.detector.max_keypoints.to_native(),
             threshold: self.detector.threshold.to_native(),
             border: self.detector.border.to_native(),
+            subpixel: self.detector.subpixel,
         }
     }
     pub fn local_desc_dim(&self) -> u32 {

@@ -1,11 +1,14 @@
-//! 2D-3D matching: 2,000 query descriptors of 256 dimensions (HF-Net's) against the
-//! observations of a place, 1k / 10k / 100k rows stored as f16 or i8, with the
-//! landmark-aware ratio test (0.9). Observations come four per 3D point, each a noisy copy
-//! of its point's descriptor, and every query has a true point, so the ratio test sees
-//! both same-point and different-point neighbour pairs.
+//! 2D-3D matching with the landmark-aware ratio test (0.9), rows stored as f16 or i8.
+//! Observations come four per 3D point, each a noisy copy of its point's descriptor, and
+//! every query has a true point, so the ratio test sees both same-point and
+//! different-point neighbour pairs.
 //!
-//! 100k rows take tens of seconds a call on the 2-core x86 dev machine, so that size runs
-//! only with `HFLOC_BENCH_LARGE=1`.
+//! - `matching`: 2,000 queries of 256 dimensions against one contiguous run of 1k / 10k /
+//!   100k rows. 100k rows take seconds a call, so that size runs only with
+//!   `HFLOC_BENCH_LARGE=1`.
+//! - `place`: the localizer's case on the fountain-P11 map: 1,000 and 2,000 queries of 128
+//!   dimensions against a place of 8,192 observations in 10 reference images, searched as
+//!   10 row blocks in place (`match_row_blocks`), a point's observations spread over them.
 
 use std::time::Duration;
 
@@ -13,19 +16,29 @@ use criterion::{
     BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main,
 };
 use hfloc_benches as support;
-use hfloc_core::matching::{DEFAULT_TILE_ROWS, DbDescriptors, LandmarkMatcher, MatchBuffer};
+use hfloc_core::matching::{
+    DEFAULT_TILE_ROWS, DbDescriptors, LandmarkMatcher, MatchBuffer, RowBlock, RowBlocks,
+};
 
 const QUERIES: usize = 2_000;
 const DIM: usize = 256;
 const ROWS: &[usize] = &[1_000, 10_000];
 const LARGE_ROWS: &[usize] = &[100_000];
 const RATIO: f32 = 0.9;
+const PLACE_DIM: usize = 128;
+const PLACE_ROWS: usize = 8_192;
+const PLACE_IMAGES: usize = 10;
+const PLACE_QUERIES: &[usize] = &[1_000, 2_000];
 
 fn matching(c: &mut Criterion) {
     let mut matcher = match LandmarkMatcher::new(QUERIES, DIM, DEFAULT_TILE_ROWS) {
         Ok(m) => m,
         Err(e) => return support::skip("matching", e),
     };
+    if support::measuring() {
+        let (f32_kernel, int_kernel) = matcher.kernels();
+        eprintln!("matching kernels: {f32_kernel} (f16), {int_kernel} (i8)");
+    }
     let mut matches = MatchBuffer::with_capacity(QUERIES);
     let mut group = c.benchmark_group("matching");
     let mut sizes = support::sizes(ROWS).to_vec();
@@ -95,9 +108,98 @@ fn matching(c: &mut Criterion) {
     group.finish();
 }
 
+/// The place as the localizer hands it over: one row block per reference image, each a
+/// slice of the map's observation arrays.
+fn place_blocks<'a>(
+    descriptors: DbDescriptors<'a>,
+    points: &'a [u32],
+    dim: usize,
+) -> RowBlocks<'a> {
+    let per_image = points.len().div_ceil(PLACE_IMAGES);
+    let mut blocks = RowBlocks::new();
+    for (image, rows) in (0..points.len()).step_by(per_image).enumerate() {
+        let rows = rows..(rows + per_image).min(points.len());
+        let values = rows.start * dim..rows.end * dim;
+        let descriptors = match descriptors {
+            DbDescriptors::F32(v) => DbDescriptors::F32(&v[values]),
+            DbDescriptors::F16(v) => DbDescriptors::F16(&v[values]),
+            DbDescriptors::I8 { data, scale } => DbDescriptors::I8 {
+                data: &data[values],
+                scale,
+            },
+        };
+        // Images in retrieval order, not map order, as a place lists them.
+        let first_row = ((PLACE_IMAGES - image) * per_image) as u32;
+        if blocks
+            .push(RowBlock {
+                first_row,
+                points: &points[rows],
+                descriptors,
+            })
+            .is_err()
+        {
+            break;
+        }
+    }
+    blocks
+}
+
+fn place(c: &mut Criterion) {
+    let max_queries = PLACE_QUERIES[PLACE_QUERIES.len() - 1];
+    let mut matcher = match LandmarkMatcher::new(max_queries, PLACE_DIM, DEFAULT_TILE_ROWS) {
+        Ok(m) => m,
+        Err(e) => return support::skip("place", e),
+    };
+    let mut matches = MatchBuffer::with_capacity(max_queries);
+    let obs = support::observations(PLACE_ROWS, PLACE_DIM, 4, max_queries, 77);
+    let f16 = support::to_f16(&obs.db);
+    let (i8_data, scale) = support::quantise_i8(&obs.db);
+    let mut group = c.benchmark_group("place");
+    for &queries in support::sizes(PLACE_QUERIES) {
+        let query = &obs.queries[..queries * PLACE_DIM];
+        group.throughput(Throughput::Elements((PLACE_ROWS * queries) as u64));
+        let encodings = [
+            ("f16", DbDescriptors::F16(&f16)),
+            (
+                "i8",
+                DbDescriptors::I8 {
+                    data: &i8_data,
+                    scale,
+                },
+            ),
+        ];
+        for (name, db) in encodings {
+            let blocks = place_blocks(db, &obs.db_point, PLACE_DIM);
+            matches.clear();
+            match matcher.match_row_blocks(query, &blocks, RATIO, &mut matches) {
+                Ok(stats) if support::measuring() => eprintln!(
+                    "place/{name}/{queries}: {} of {} queries matched",
+                    stats.matched, stats.queries
+                ),
+                Ok(_) => {}
+                Err(e) => {
+                    support::skip(&format!("place/{name}"), e);
+                    continue;
+                }
+            }
+            group.bench_with_input(
+                BenchmarkId::new(format!("{queries}x{PLACE_DIM}_{name}"), PLACE_ROWS),
+                &queries,
+                |b, _| {
+                    b.iter(|| {
+                        matches.clear();
+                        matcher.match_row_blocks(query, &blocks, RATIO, &mut matches)
+                    });
+                },
+            );
+        }
+    }
+    group.finish();
+}
+
 criterion_group! {
     name = benches;
     config = support::criterion();
-    targets = matching
+    targets = matching, place
 }
 criterion_main!(benches);

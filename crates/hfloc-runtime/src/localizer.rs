@@ -3,19 +3,20 @@
 //! places → per place, landmark-aware 2D-3D matching → P3P-RANSAC + refinement, stopping at
 //! the first place that yields a pose with enough inliers.
 //!
-//! Every buffer is sized in [`Localizer::new`] from the map (its largest place) and the
+//! Every buffer is sized in [`Localizer::new`] from the map and the
 //! keypoint cap, so [`Localizer::localize`] allocates nothing of its own.
 
 use std::time::Instant;
 
-use half::f16;
 use hfloc_core::camera::Camera;
 use hfloc_core::covis::{CovisClusterer, Place};
-use hfloc_core::matching::{DEFAULT_TILE_ROWS, DbDescriptors, LandmarkMatcher, MatchBuffer};
+use hfloc_core::matching::{
+    DEFAULT_TILE_ROWS, DbDescriptors, LandmarkMatcher, MatchBuffer, RowBlock, RowBlocks,
+};
 use hfloc_core::pose::Pose;
 use hfloc_core::ransac::{PnpRansac, PnpRansacConfig};
 use hfloc_core::retrieval::{MAX_PRIORS, Pca, Prior, top_k};
-use hfloc_map::map::{DescriptorEncoding, DescriptorRows, MapView};
+use hfloc_map::map::{DescriptorRows, MapView};
 use hfloc_net::{FeatureExtractor, Features, NetError};
 
 /// Parameters of the localizer; the defaults are the paper's.
@@ -152,13 +153,9 @@ pub struct Localizer<'m> {
     places: heapless::Vec<Place, MAX_PRIORS>,
     clusterer: CovisClusterer,
     matcher: LandmarkMatcher,
+    /// Matches of the current place; `db_row` is the map's observation row (the matcher
+    /// reads each reference image's observations in place, as a row block).
     matches: MatchBuffer,
-    /// The current place's observations, copied contiguously so one matrix product covers
-    /// them: descriptor rows in the map's encoding, their 3D points and map rows.
-    place_f16: Vec<f16>,
-    place_i8: Vec<i8>,
-    place_points: Vec<u32>,
-    place_rows: Vec<u32>,
     keypoints_2d: Vec<[f32; 2]>,
     points_3d: Vec<[f32; 3]>,
     ransac: PnpRansac,
@@ -231,21 +228,7 @@ impl<'m> Localizer<'m> {
                 params.input_height()
             )));
         }
-        // The largest place: the `num_priors` images with the most observations together.
-        let mut per_image: Vec<usize> = (0..map.n_images())
-            .map(|i| map.image_points(i).map_or(0, <[u32]>::len))
-            .collect();
-        per_image.sort_unstable_by(|a, b| b.cmp(a));
-        let max_place_obs: usize = per_image
-            .iter()
-            .take(config.num_priors)
-            .sum::<usize>()
-            .max(1);
         let max_keypoints = extractor.max_keypoints();
-        let (place_f16, place_i8) = match map.descriptor_encoding() {
-            DescriptorEncoding::F16 => (vec![f16::ZERO; max_place_obs * dim], Vec::new()),
-            DescriptorEncoding::I8 => (Vec::new(), vec![0i8; max_place_obs * dim]),
-        };
         let ransac = PnpRansac::new(max_keypoints, config.ransac)
             .map_err(|e| LocalizeError::Config(e.to_string()))?;
         let matcher = LandmarkMatcher::new(max_keypoints, dim, DEFAULT_TILE_ROWS)
@@ -258,10 +241,6 @@ impl<'m> Localizer<'m> {
             clusterer: CovisClusterer::new(map.n_images(), map.n_points()),
             matcher,
             matches: MatchBuffer::with_capacity(max_keypoints),
-            place_f16,
-            place_i8,
-            place_points: vec![0; max_place_obs],
-            place_rows: vec![0; max_place_obs],
             keypoints_2d: Vec::with_capacity(max_keypoints),
             points_3d: Vec::with_capacity(max_keypoints),
             ransac,
@@ -392,11 +371,7 @@ impl<'m> Localizer<'m> {
             .map(move |(i, m)| Correspondence {
                 keypoint: self.features.keypoints[m.query as usize],
                 point: m.point,
-                observation: self
-                    .place_rows
-                    .get(m.db_row as usize)
-                    .copied()
-                    .unwrap_or(u32::MAX),
+                observation: m.db_row,
                 inlier: inliers.get(i).copied().unwrap_or(false),
             })
     }
@@ -424,23 +399,14 @@ impl<'m> Localizer<'m> {
         result: &mut Localization,
     ) -> Result<bool, LocalizeError> {
         let t = Instant::now();
-        let (rows, truncated) = self.gather_place(place);
+        let (blocks, truncated) = self.gather_place(place);
         result.truncated |= truncated;
         self.matches.clear();
-        let dim = self.map.local_desc_dim();
-        let db = match self.map.descriptor_encoding() {
-            DescriptorEncoding::F16 => DbDescriptors::F16(&self.place_f16[..rows * dim]),
-            DescriptorEncoding::I8 => DbDescriptors::I8 {
-                data: &self.place_i8[..rows * dim],
-                scale: self.i8_scale(),
-            },
-        };
         let stats = self
             .matcher
-            .match_landmark_aware(
+            .match_row_blocks(
                 &self.features.descriptors,
-                db,
-                &self.place_points[..rows],
+                &blocks,
                 self.config.ratio,
                 &mut self.matches,
             )
@@ -473,44 +439,32 @@ impl<'m> Localizer<'m> {
         Ok(estimate.num_inliers >= self.config.ransac.min_inliers)
     }
 
-    fn i8_scale(&self) -> f32 {
-        match self.map.obs_descriptors() {
-            DescriptorRows::I8 { scale, .. } => scale,
-            DescriptorRows::F16(_) => 1.0,
-        }
-    }
-
-    /// Copies the place's observations into the contiguous scratch; frames beyond the
-    /// capacity are dropped whole, in place order (deterministic), and reported.
-    fn gather_place(&mut self, place: &Place) -> (usize, bool) {
-        let dim = self.map.local_desc_dim();
-        let capacity = self.place_points.len();
-        let mut rows = 0;
+    /// The place's observations as row blocks, one per reference image, read in place from
+    /// the map (no copy); images beyond the block capacity are dropped, in place order
+    /// (deterministic), and reported.
+    fn gather_place(&self, place: &Place) -> (RowBlocks<'m>, bool) {
+        let map = self.map;
+        let mut blocks = RowBlocks::new();
         let mut truncated = false;
         for &frame in &place.frames {
-            let Some(obs) = self.map.image_observations(frame as usize) else {
+            let Some(obs) = map.image_observations(frame as usize) else {
                 continue;
             };
-            let n = obs.len();
-            if rows + n > capacity {
+            let descriptors = match obs.desc {
+                DescriptorRows::F16(d) => DbDescriptors::F16(d),
+                DescriptorRows::I8 { data, scale } => DbDescriptors::I8 { data, scale },
+            };
+            let block = RowBlock {
+                first_row: obs.first,
+                points: obs.points,
+                descriptors,
+            };
+            if blocks.push(block).is_err() {
                 truncated = true;
                 break;
             }
-            self.place_points[rows..rows + n].copy_from_slice(obs.points);
-            for (k, row) in self.place_rows[rows..rows + n].iter_mut().enumerate() {
-                *row = obs.first + k as u32;
-            }
-            match obs.desc {
-                DescriptorRows::F16(d) => {
-                    self.place_f16[rows * dim..(rows + n) * dim].copy_from_slice(d)
-                }
-                DescriptorRows::I8 { data, .. } => {
-                    self.place_i8[rows * dim..(rows + n) * dim].copy_from_slice(data)
-                }
-            }
-            rows += n;
         }
-        (rows, truncated)
+        (blocks, truncated)
     }
 
     /// The reference image whose observations gave the most inliers.
@@ -522,7 +476,7 @@ impl<'m> Localizer<'m> {
             if !inlier {
                 continue;
             }
-            let Some(image) = self.image_of_row(self.place_rows[m.db_row as usize]) else {
+            let Some(image) = self.image_of_row(m.db_row) else {
                 continue;
             };
             let votes = &mut self.reference_votes[image as usize];

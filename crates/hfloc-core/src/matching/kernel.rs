@@ -12,11 +12,12 @@ use half::f16;
 
 /// Queries per packed group: 2 AVX-512, 4 AVX2 or 8 NEON vectors of f32.
 pub(super) const GROUP: usize = 32;
-/// Tiles hold a multiple of this many rows (rows past the end are computed, never
-/// offered), so kernels run whole row blocks (8 on AVX-512, 4 elsewhere) without a tail.
-pub(super) const ROW_PAD: usize = 8;
+/// Database rows per tile block. A tile is whole blocks (rows past the end are computed,
+/// never offered), each stored dimension-major — `[k][row]` — so a kernel's broadcasts of
+/// one dimension of 8 rows are one small array and need no index arithmetic.
+pub(super) const BLOCK: usize = 8;
 /// Packed dimensions are zero-padded to a multiple of this, so no kernel has a tail in
-/// the dimension either: 16 i8 values fill one NEON register, 16 f32 one AVX-512 register.
+/// the dimension: 16 i8 values fill one NEON register, 16 f32 one AVX-512 register.
 pub(super) const DIM_PAD: usize = 16;
 
 /// Score type of a kernel: f32 dot products, or exact i32 ones of quantised vectors.
@@ -81,14 +82,21 @@ impl<S: Score> Top2<S> {
     }
 }
 
+// Kernels read their inputs as arrays (`[[f32; GROUP]]` per dimension and so on) and
+// reinterpret them as vectors by value. The dev profile keeps debug assertions on for our
+// crates, and there `_mm*_loadu_*` (through `read_unaligned`), `get_unchecked`,
+// `pointer::add` and raw-pointer reads all carry UB-check branches, which cost the kernels
+// more than half their speed; an array read through a reference carries none.
+
 /// Offers tile rows `first_row..first_row + rows` to one group of queries.
 ///
-/// `group`: `[dim][GROUP]` f32; `tile`: at least `rows.next_multiple_of(ROW_PAD) × dim`
-/// values, row-major; `dim` a multiple of [`DIM_PAD`]; `first_row + rows ≤ u32::MAX`.
+/// `group`: one `[f32; GROUP]` per dimension (its length is the padded dimension `dim`,
+/// a multiple of [`DIM_PAD`]); `tile`: at least `rows.div_ceil(BLOCK) · dim` entries,
+/// block after block, each `[k][row]`; `first_row + rows ≤ u32::MAX`.
 ///
 /// # Safety
 /// The CPU must have the features of the kernel's entry in [`f32_kernels`].
-pub(super) type F32Run = unsafe fn(&[f32], &[f32], usize, usize, u32, &mut Top2<f32>);
+pub(super) type F32Run = unsafe fn(&[[f32; GROUP]], &[[f32; BLOCK]], usize, u32, &mut Top2<f32>);
 
 /// Converts `src` into `dst` (equal lengths) for f16 databases.
 ///
@@ -96,20 +104,30 @@ pub(super) type F32Run = unsafe fn(&[f32], &[f32], usize, usize, u32, &mut Top2<
 /// As for [`F32Run`].
 pub(super) type F16Convert = unsafe fn(&[f16], &mut [f32]);
 
-/// The integer twin of [`F32Run`] over i16 values in −128..=127, in the query layout of
-/// its [`IntKernel`] variant; `tile` holds rows row-major.
+/// [`F32Run`] on i16 values in −128..=127: queries `[k][q]`, tile blocks `[k][row]`.
 ///
 /// # Safety
 /// As for [`F32Run`].
-pub(super) type I16Run = unsafe fn(&[i16], &[i16], usize, usize, u32, &mut Top2<i32>);
+pub(super) type PlainRun = unsafe fn(&[[i16; GROUP]], &[[i16; BLOCK]], usize, u32, &mut Top2<i32>);
 
-/// [`I16Run`] over i8 values (queries in −127..=127).
+/// [`F32Run`] on pairs of consecutive dimensions (x86 `vpmaddwd`): queries
+/// `[k / 2][q][k % 2]` as i16, tile blocks `[k / 2][row]` with both dimensions of a row
+/// in one i32 (low half first), ready for a 32-bit broadcast.
 ///
 /// # Safety
 /// As for [`F32Run`].
-pub(super) type I8Run = unsafe fn(&[i8], &[i8], usize, usize, u32, &mut Top2<i32>);
+pub(super) type PairRun =
+    unsafe fn(&[[i16; 2 * GROUP]], &[[i32; BLOCK]], usize, u32, &mut Top2<i32>);
 
-/// An f32 kernel and the f16 converter that packs its tiles.
+/// [`F32Run`] on quads of consecutive dimensions (AArch64 `sdot`): queries
+/// `[k / 4][q][k % 4]`, tile blocks `[k / 4][row][k % 4]`, all i8.
+///
+/// # Safety
+/// As for [`F32Run`].
+pub(super) type QuadRun =
+    unsafe fn(&[[i8; 4 * GROUP]], &[[i8; 4 * BLOCK]], usize, u32, &mut Top2<i32>);
+
+/// An f32 kernel and the f16 converter that fills its tiles.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct F32Kernel {
     pub name: &'static str,
@@ -117,29 +135,14 @@ pub(super) struct F32Kernel {
     pub convert: F16Convert,
 }
 
-/// An integer kernel with the query layout it reads (`k` a dimension, `q` a lane).
+/// An integer kernel, by the layout it reads.
 #[derive(Debug, Clone, Copy)]
 pub(super) enum IntKernel {
-    /// Queries `[k][q]` as i16, tile rows i16 (portable, NEON `smlal`).
-    Plain16(I16Run),
-    /// Queries `[k / 2][q][k % 2]` as i16, tile rows i16 (x86 `vpmaddwd`: one 32-bit
-    /// broadcast of a row is two consecutive dimensions).
-    Pairs16(I16Run),
-    /// Queries `[k / 4][q][k % 4]` as i8, tile rows i8 (AArch64 `sdot`).
+    Plain(PlainRun),
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    Pairs(PairRun),
     #[cfg_attr(not(target_arch = "aarch64"), allow(dead_code))]
-    Quads8(I8Run),
-}
-
-impl IntKernel {
-    /// Position of dimension `k` of lane `q` in a packed query group.
-    #[inline(always)]
-    pub fn query_index(&self, k: usize, q: usize) -> usize {
-        match self {
-            IntKernel::Plain16(_) => k * GROUP + q,
-            IntKernel::Pairs16(_) => (k / 2) * GROUP * 2 + q * 2 + k % 2,
-            IntKernel::Quads8(_) => (k / 4) * GROUP * 4 + q * 4 + k % 4,
-        }
-    }
+    Quads(QuadRun),
 }
 
 /// A named integer kernel.
@@ -147,6 +150,180 @@ impl IntKernel {
 pub(super) struct IntEntry {
     pub name: &'static str,
     pub kernel: IntKernel,
+}
+
+/// Packed queries and one tile for the f32 kernels.
+#[derive(Debug, Clone)]
+pub(super) struct F32Buffers {
+    /// `groups · dim` entries: group after group.
+    pub queries: Vec<[f32; GROUP]>,
+    /// `blocks · dim` entries.
+    pub tile: Vec<[f32; BLOCK]>,
+}
+
+impl F32Buffers {
+    pub fn new(groups: usize, blocks: usize, dim: usize) -> Self {
+        Self {
+            queries: vec![[0.0; GROUP]; groups * dim],
+            tile: vec![[0.0; BLOCK]; blocks * dim],
+        }
+    }
+
+    /// Writes query `q`'s values (fewer than `dim` leaves the padding as it is: zero).
+    pub fn set_query(&mut self, dim: usize, q: usize, values: impl Iterator<Item = f32>) {
+        let group = &mut self.queries[q / GROUP * dim..(q / GROUP + 1) * dim];
+        for (unit, v) in group.iter_mut().zip(values) {
+            unit[q % GROUP] = v;
+        }
+    }
+
+    /// Writes tile row `slot` (as for [`Self::set_query`]).
+    pub fn set_row(&mut self, dim: usize, slot: usize, values: &[f32]) {
+        let block = &mut self.tile[slot / BLOCK * dim..(slot / BLOCK + 1) * dim];
+        for (unit, &v) in block.iter_mut().zip(values) {
+            unit[slot % BLOCK] = v;
+        }
+    }
+
+    /// Runs `kernel` on query group `group` and the first `rows` rows of the tile.
+    ///
+    /// # Safety
+    /// `kernel` must come from [`f32_kernels`]; `first_row + rows ≤ u32::MAX`.
+    pub unsafe fn run(
+        &self,
+        kernel: F32Kernel,
+        dim: usize,
+        group: usize,
+        rows: usize,
+        first_row: u32,
+        top: &mut Top2<f32>,
+    ) {
+        let queries = &self.queries[group * dim..(group + 1) * dim];
+        let tile = &self.tile[..rows.div_ceil(BLOCK) * dim];
+        // SAFETY: the caller's guarantees, and the slices follow the `F32Run` contract.
+        unsafe { (kernel.run)(queries, tile, rows, first_row, top) }
+    }
+}
+
+/// Packed quantised queries and one tile in an integer kernel's layout.
+#[derive(Debug, Clone)]
+pub(super) enum IntBuffers {
+    Plain(Vec<[i16; GROUP]>, Vec<[i16; BLOCK]>),
+    Pairs(Vec<[i16; 2 * GROUP]>, Vec<[i32; BLOCK]>),
+    Quads(Vec<[i8; 4 * GROUP]>, Vec<[i8; 4 * BLOCK]>),
+}
+
+impl IntBuffers {
+    pub fn new(kernel: IntKernel, groups: usize, blocks: usize, dim: usize) -> Self {
+        match kernel {
+            IntKernel::Plain(_) => IntBuffers::Plain(
+                vec![[0; GROUP]; groups * dim],
+                vec![[0; BLOCK]; blocks * dim],
+            ),
+            IntKernel::Pairs(_) => IntBuffers::Pairs(
+                vec![[0; 2 * GROUP]; groups * dim / 2],
+                vec![[0; BLOCK]; blocks * dim / 2],
+            ),
+            IntKernel::Quads(_) => IntBuffers::Quads(
+                vec![[0; 4 * GROUP]; groups * dim / 4],
+                vec![[0; 4 * BLOCK]; blocks * dim / 4],
+            ),
+        }
+    }
+
+    /// Writes query `q`'s quantised values (−127..=127; see [`F32Buffers::set_query`]).
+    pub fn set_query(&mut self, dim: usize, q: usize, values: impl Iterator<Item = i8>) {
+        let (g, lane) = (q / GROUP, q % GROUP);
+        match self {
+            IntBuffers::Plain(queries, _) => {
+                for (unit, v) in queries[g * dim..(g + 1) * dim].iter_mut().zip(values) {
+                    unit[lane] = i16::from(v);
+                }
+            }
+            IntBuffers::Pairs(queries, _) => {
+                let units = &mut queries[g * dim / 2..(g + 1) * dim / 2];
+                for (k, v) in values.enumerate().take(dim) {
+                    units[k / 2][lane * 2 + k % 2] = i16::from(v);
+                }
+            }
+            IntBuffers::Quads(queries, _) => {
+                let units = &mut queries[g * dim / 4..(g + 1) * dim / 4];
+                for (k, v) in values.enumerate().take(dim) {
+                    units[k / 4][lane * 4 + k % 4] = v;
+                }
+            }
+        }
+    }
+
+    /// Writes tile row `slot` from i8 values (see [`F32Buffers::set_row`]).
+    pub fn set_row(&mut self, dim: usize, slot: usize, values: &[i8]) {
+        let (b, r) = (slot / BLOCK, slot % BLOCK);
+        match self {
+            IntBuffers::Plain(_, tile) => {
+                for (unit, &v) in tile[b * dim..(b + 1) * dim].iter_mut().zip(values) {
+                    unit[r] = i16::from(v);
+                }
+            }
+            IntBuffers::Pairs(_, tile) => {
+                let units = &mut tile[b * dim / 2..(b + 1) * dim / 2];
+                for (unit, pair) in units.iter_mut().zip(values.chunks(2)) {
+                    let lo = pair.first().map_or(0, |&v| i16::from(v) as u16);
+                    let hi = pair.get(1).map_or(0, |&v| i16::from(v) as u16);
+                    unit[r] = (u32::from(lo) | (u32::from(hi) << 16)) as i32;
+                }
+            }
+            IntBuffers::Quads(_, tile) => {
+                let units = &mut tile[b * dim / 4..(b + 1) * dim / 4];
+                for (unit, quad) in units.iter_mut().zip(values.chunks(4)) {
+                    unit[r * 4..r * 4 + quad.len()].copy_from_slice(quad);
+                }
+            }
+        }
+    }
+
+    /// Runs `kernel` (the one these buffers were made for) as [`F32Buffers::run`] does.
+    ///
+    /// # Safety
+    /// As for [`F32Buffers::run`], with `kernel` from [`int_kernels`].
+    pub unsafe fn run(
+        &self,
+        kernel: IntKernel,
+        dim: usize,
+        group: usize,
+        rows: usize,
+        first_row: u32,
+        top: &mut Top2<i32>,
+    ) {
+        let blocks = rows.div_ceil(BLOCK);
+        // SAFETY: the caller's guarantees; the slices follow each kernel's contract.
+        unsafe {
+            match (self, kernel) {
+                (IntBuffers::Plain(queries, tile), IntKernel::Plain(run)) => run(
+                    &queries[group * dim..(group + 1) * dim],
+                    &tile[..blocks * dim],
+                    rows,
+                    first_row,
+                    top,
+                ),
+                (IntBuffers::Pairs(queries, tile), IntKernel::Pairs(run)) => run(
+                    &queries[group * dim / 2..(group + 1) * dim / 2],
+                    &tile[..blocks * dim / 2],
+                    rows,
+                    first_row,
+                    top,
+                ),
+                (IntBuffers::Quads(queries, tile), IntKernel::Quads(run)) => run(
+                    &queries[group * dim / 4..(group + 1) * dim / 4],
+                    &tile[..blocks * dim / 4],
+                    rows,
+                    first_row,
+                    top,
+                ),
+                // Buffers are always made for their engine's kernel.
+                _ => {}
+            }
+        }
+    }
 }
 
 /// Every f32 kernel this build has and this CPU runs, best first; the portable one last.
@@ -184,26 +361,16 @@ mod tests {
     use super::*;
     use crate::matching::test_support::TestRng;
 
-    fn groups_f32(rng: &mut TestRng, dim: usize, rows: usize) -> (Vec<f32>, Vec<f32>) {
-        let group = (0..dim * GROUP).map(|_| rng.normal()).collect();
-        let tile = (0..rows.next_multiple_of(ROW_PAD) * dim)
-            .map(|_| rng.normal())
-            .collect();
-        (group, tile)
-    }
-
-    /// Runs `run` over two tiles as the search does: rows `7..7 + rows` then the same
+    /// Runs `run` over two tiles as the search does: rows `7..7 + rows`, then the same
     /// tile again (every score ties the first pass, so only the tie rule decides).
-    fn two_tiles<S: Score, T>(
-        run: impl Fn(&[T], &mut Top2<S>, u32),
-        tile: &[T],
-        rows: u32,
-    ) -> Top2<S> {
+    fn two_tiles<S: Score>(run: impl Fn(&mut Top2<S>, u32), rows: usize) -> Top2<S> {
         let mut top = Top2::EMPTY;
-        run(tile, &mut top, 7);
-        run(tile, &mut top, 7 + rows);
+        run(&mut top, 7);
+        run(&mut top, 7 + rows as u32);
         top
     }
+
+    const SHAPES: [(usize, usize); 5] = [(16, 1), (16, 13), (32, 8), (128, 37), (256, 64)];
 
     #[test]
     fn every_f32_kernel_agrees_with_the_portable_reference() {
@@ -211,35 +378,36 @@ mod tests {
         let reference = kernels[kernels.len() - 1];
         assert_eq!(reference.name, "portable");
         let mut rng = TestRng::new(21);
-        for (dim, rows) in [(16usize, 1usize), (16, 13), (32, 8), (128, 37), (256, 64)] {
-            let (group, tile) = groups_f32(&mut rng, dim, rows);
+        for (dim, rows) in SHAPES {
+            let query: Vec<f32> = (0..GROUP * dim).map(|_| rng.normal()).collect();
+            let db: Vec<f32> = (0..rows * dim).map(|_| rng.normal()).collect();
+            let mut buffers = F32Buffers::new(1, rows.div_ceil(BLOCK), dim);
+            for (q, values) in query.chunks_exact(dim).enumerate() {
+                buffers.set_query(dim, q, values.iter().copied());
+            }
+            for (slot, values) in db.chunks_exact(dim).enumerate() {
+                buffers.set_row(dim, slot, values);
+            }
             let run_with = |kernel: F32Kernel| {
+                // SAFETY: listed kernels run on this CPU; few rows.
                 two_tiles(
-                    |tile, top, first| {
-                        // SAFETY: the list holds only kernels whose features were detected;
-                        // the sizes follow the `F32Run` contract.
-                        unsafe { (kernel.run)(&group, tile, dim, rows, first, top) }
-                    },
-                    &tile,
-                    rows as u32,
+                    |top, first| unsafe { buffers.run(kernel, dim, 0, rows, first, top) },
+                    rows,
                 )
             };
             let expected = run_with(reference);
             for kernel in &kernels {
                 let got = run_with(*kernel);
-                for lane in 0..GROUP {
-                    let name = kernel.name;
+                let name = kernel.name;
+                for (lane, q) in query.chunks_exact(dim).enumerate() {
                     let (e1, e2) = (expected.best[lane], expected.second[lane]);
                     let (g1, g2) = (got.best[lane], got.second[lane]);
                     assert!((g1 - e1).abs() <= 1e-4 * (1.0 + e1.abs()), "{name} {dim}");
                     assert!((g2 - e2).abs() <= 1e-4 * (1.0 + e2.abs()), "{name} {dim}");
                     // Rows agree wherever rounding cannot reorder them.
-                    let mut scores: Vec<f32> = (0..rows)
-                        .map(|r| {
-                            (0..dim)
-                                .map(|k| group[k * GROUP + lane] * tile[r * dim + k])
-                                .sum()
-                        })
+                    let mut scores: Vec<f32> = db
+                        .chunks_exact(dim)
+                        .map(|row| row.iter().zip(q).map(|(a, b)| a * b).sum())
                         .collect();
                     scores.sort_by(|a, b| b.total_cmp(a));
                     if rows < 2 || scores[0] - scores[1] > 1e-3 {
@@ -260,16 +428,12 @@ mod tests {
         let reference = kernels[kernels.len() - 1];
         assert_eq!(reference.name, "portable");
         let mut rng = TestRng::new(22);
-        for (dim, rows) in [(16usize, 1usize), (16, 13), (32, 8), (128, 37), (256, 64)] {
-            // Extreme values on purpose: −128 rows against ±127 queries.
-            let values: Vec<i8> = (0..dim * GROUP).map(|_| rng.below(255) as i8).collect();
-            let mut plain = vec![0i8; dim * GROUP];
-            for (q, lane) in values.chunks_exact(dim).zip(0..) {
-                for (k, &v) in q.iter().enumerate() {
-                    plain[k * GROUP + lane] = v.max(-127);
-                }
-            }
-            let tile_i8: Vec<i8> = (0..rows.next_multiple_of(ROW_PAD) * dim)
+        for (dim, rows) in SHAPES {
+            // Extreme values on purpose: −128 in rows against ±127 queries.
+            let query: Vec<i8> = (0..GROUP * dim)
+                .map(|_| (rng.below(255) as i32 - 127) as i8)
+                .collect();
+            let db: Vec<i8> = (0..rows * dim)
                 .map(|i| {
                     if i % 11 == 0 {
                         -128
@@ -278,31 +442,33 @@ mod tests {
                     }
                 })
                 .collect();
-            let tile_i16: Vec<i16> = tile_i8.iter().map(|&v| i16::from(v)).collect();
             let run_with = |entry: IntEntry| {
-                let mut packed = vec![0i8; dim * GROUP];
-                for k in 0..dim {
-                    for q in 0..GROUP {
-                        packed[entry.kernel.query_index(k, q)] = plain[k * GROUP + q];
-                    }
+                let mut buffers = IntBuffers::new(entry.kernel, 1, rows.div_ceil(BLOCK), dim);
+                for (q, values) in query.chunks_exact(dim).enumerate() {
+                    buffers.set_query(dim, q, values.iter().copied());
                 }
-                let wide: Vec<i16> = packed.iter().map(|&v| i16::from(v)).collect();
-                match entry.kernel {
-                    IntKernel::Plain16(run) | IntKernel::Pairs16(run) => two_tiles(
-                        // SAFETY: as in the f32 battery.
-                        |tile, top, first| unsafe { run(&wide, tile, dim, rows, first, top) },
-                        &tile_i16,
-                        rows as u32,
-                    ),
-                    IntKernel::Quads8(run) => two_tiles(
-                        // SAFETY: as in the f32 battery.
-                        |tile, top, first| unsafe { run(&packed, tile, dim, rows, first, top) },
-                        &tile_i8,
-                        rows as u32,
-                    ),
+                for (slot, values) in db.chunks_exact(dim).enumerate() {
+                    buffers.set_row(dim, slot, values);
                 }
+                // SAFETY: listed kernels run on this CPU; few rows.
+                two_tiles(
+                    |top, first| unsafe { buffers.run(entry.kernel, dim, 0, rows, first, top) },
+                    rows,
+                )
             };
             let expected = run_with(reference);
+            for (lane, q) in query.chunks_exact(dim).enumerate() {
+                let exact = db
+                    .chunks_exact(dim)
+                    .map(|row| {
+                        row.iter()
+                            .zip(q)
+                            .map(|(&a, &b)| i32::from(a) * i32::from(b))
+                            .sum::<i32>()
+                    })
+                    .max();
+                assert_eq!(Some(expected.best[lane]), exact, "portable, dim {dim}");
+            }
             for entry in &kernels {
                 assert_eq!(run_with(*entry), expected, "{} dim {dim}", entry.name);
             }
@@ -327,6 +493,7 @@ mod tests {
     fn the_list_names_every_kernel_once_with_the_portable_one_last() {
         let names: Vec<&str> = f32_kernels().iter().map(|k| k.name).collect();
         let int_names: Vec<&str> = int_kernels().iter().map(|k| k.name).collect();
+        eprintln!("kernels on this CPU: f32 {names:?}, integer {int_names:?}");
         for list in [&names, &int_names] {
             assert_eq!(list.last(), Some(&"portable"));
             let mut unique = list.to_vec();
@@ -337,7 +504,15 @@ mod tests {
         if std::arch::is_x86_feature_detected!("avx512f") {
             assert_eq!(names[0], "avx512f");
         }
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512bw") {
+            assert_eq!(int_names[0], "avx512bw");
+        }
         #[cfg(target_arch = "aarch64")]
-        assert_eq!(names[0], "neon");
+        {
+            assert_eq!(names[0], "neon");
+            let sdot = std::arch::is_aarch64_feature_detected!("dotprod");
+            assert_eq!(int_names[0], if sdot { "sdot" } else { "neon" });
+        }
     }
 }

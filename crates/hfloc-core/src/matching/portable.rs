@@ -4,7 +4,7 @@
 use half::f16;
 use half::slice::HalfFloatSliceExt;
 
-use super::kernel::{F32Kernel, GROUP, IntEntry, IntKernel, Top2};
+use super::kernel::{BLOCK, F32Kernel, GROUP, IntEntry, IntKernel, Top2};
 
 pub(super) const F32: F32Kernel = F32Kernel {
     name: "portable",
@@ -14,32 +14,40 @@ pub(super) const F32: F32Kernel = F32Kernel {
 
 pub(super) const INT: IntEntry = IntEntry {
     name: "portable",
-    kernel: IntKernel::Plain16(run_i16),
+    kernel: IntKernel::Plain(run_i16),
 };
 
-/// The [`F32Run`](super::kernel::F32Run) contract, one row at a time, each dot product
-/// summed in dimension order. The 32-lane inner loop vectorises at any SIMD width.
+/// The [`F32Run`](super::kernel::F32Run) contract, one block of rows at a time, each dot
+/// product summed in dimension order.
 ///
 /// # Safety
-/// None beyond the slice lengths, which are checked.
+/// None: slices are indexed safely.
 unsafe fn run_f32(
-    group: &[f32],
-    tile: &[f32],
-    dim: usize,
+    group: &[[f32; GROUP]],
+    tile: &[[f32; BLOCK]],
     rows: usize,
     first_row: u32,
     top: &mut Top2<f32>,
 ) {
-    let group = &group[..dim * GROUP];
-    for (row, values) in (first_row..).zip(tile[..rows * dim].chunks_exact(dim)) {
-        let mut acc = [0.0f32; GROUP];
-        for (&d, q) in values.iter().zip(group.chunks_exact(GROUP)) {
-            for (a, &q) in acc.iter_mut().zip(q) {
-                *a = fmadd(q, d, *a);
+    let dim = group.len();
+    for (block, units) in tile
+        .chunks_exact(dim)
+        .take(rows.div_ceil(BLOCK))
+        .enumerate()
+    {
+        let mut acc = [[0.0f32; GROUP]; BLOCK];
+        for (q, d) in group.iter().zip(units) {
+            for (acc, &d) in acc.iter_mut().zip(d) {
+                for (a, &q) in acc.iter_mut().zip(q) {
+                    *a = fmadd(q, d, *a);
+                }
             }
         }
-        for (lane, &score) in acc.iter().enumerate() {
-            top.offer(lane, score, row);
+        let valid = BLOCK.min(rows - block * BLOCK);
+        for (row, acc) in (first_row + (block * BLOCK) as u32..).zip(&acc[..valid]) {
+            for (lane, &score) in acc.iter().enumerate() {
+                top.offer(lane, score, row);
+            }
         }
     }
 }
@@ -56,25 +64,33 @@ unsafe fn convert_f16(src: &[f16], dst: &mut [f32]) {
 /// overflow out; wrapping only keeps debug overflow checks out of the loop).
 ///
 /// # Safety
-/// None beyond the slice lengths, which are checked.
+/// None: slices are indexed safely.
 unsafe fn run_i16(
-    group: &[i16],
-    tile: &[i16],
-    dim: usize,
+    group: &[[i16; GROUP]],
+    tile: &[[i16; BLOCK]],
     rows: usize,
     first_row: u32,
     top: &mut Top2<i32>,
 ) {
-    let group = &group[..dim * GROUP];
-    for (row, values) in (first_row..).zip(tile[..rows * dim].chunks_exact(dim)) {
-        let mut acc = [0i32; GROUP];
-        for (&d, q) in values.iter().zip(group.chunks_exact(GROUP)) {
-            for (a, &q) in acc.iter_mut().zip(q) {
-                *a = a.wrapping_add(i32::from(q) * i32::from(d));
+    let dim = group.len();
+    for (block, units) in tile
+        .chunks_exact(dim)
+        .take(rows.div_ceil(BLOCK))
+        .enumerate()
+    {
+        let mut acc = [[0i32; GROUP]; BLOCK];
+        for (q, d) in group.iter().zip(units) {
+            for (acc, &d) in acc.iter_mut().zip(d) {
+                for (a, &q) in acc.iter_mut().zip(q) {
+                    *a = a.wrapping_add(i32::from(q).wrapping_mul(i32::from(d)));
+                }
             }
         }
-        for (lane, &score) in acc.iter().enumerate() {
-            top.offer(lane, score, row);
+        let valid = BLOCK.min(rows - block * BLOCK);
+        for (row, acc) in (first_row + (block * BLOCK) as u32..).zip(&acc[..valid]) {
+            for (lane, &score) in acc.iter().enumerate() {
+                top.offer(lane, score, row);
+            }
         }
     }
 }
@@ -82,7 +98,7 @@ unsafe fn run_i16(
 /// Multiply-add that is fused where the hardware fuses it for free (always on AArch64) and
 /// plain elsewhere, because an unfused target would otherwise call a slow libm `fmaf`.
 #[inline(always)]
-pub(super) fn fmadd(a: f32, b: f32, c: f32) -> f32 {
+fn fmadd(a: f32, b: f32, c: f32) -> f32 {
     #[cfg(any(target_arch = "aarch64", target_feature = "fma"))]
     {
         a.mul_add(b, c)

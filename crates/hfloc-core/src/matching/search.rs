@@ -3,7 +3,9 @@
 //! the database one tile at a time straight from its segments (no gathered copy), and runs
 //! the best kernels this CPU has over every (tile, query group) pair.
 
-use super::kernel::{self, DIM_PAD, F32Kernel, GROUP, IntEntry, IntKernel, ROW_PAD, Top2};
+use super::kernel::{
+    self, BLOCK, DIM_PAD, F32Buffers, F32Kernel, GROUP, IntBuffers, IntEntry, Top2,
+};
 use super::{DbDescriptors, I8_LEVELS, MatchError, rows_of};
 
 /// One contiguous run of database rows and its row count (validated by the caller).
@@ -48,18 +50,14 @@ pub(super) struct NearestTwo {
     tile_rows: usize,
     f32_kernel: F32Kernel,
     int_kernel: IntEntry,
-    /// Queries as groups of `[padded_dim][GROUP]`.
-    query_f32: Vec<f32>,
-    /// Quantised queries (−127..=127) in the integer kernel's layout: i16, or i8 for `sdot`.
-    query_i16: Vec<i16>,
-    query_i8: Vec<i8>,
+    /// Packed queries and one tile for the f32 kernels.
+    f32: F32Buffers,
+    /// Quantised queries (−127..=127) and one tile in the integer kernel's layout.
+    int: IntBuffers,
     /// Per-query factor turning quantised values back into real ones.
     query_scale: Vec<f32>,
-    /// One tile of database rows, row-major with `padded_dim` values per row, in the
-    /// kernels' input type.
-    tile_f32: Vec<f32>,
-    tile_i16: Vec<i16>,
-    tile_i8: Vec<i8>,
+    /// One f16 row converted to f32 before it is spread into the tile.
+    row: Vec<f32>,
     top_f32: Vec<Top2<f32>>,
     top_i32: Vec<Top2<i32>>,
     /// Whether the last search ran the integer kernels (which state holds its result).
@@ -77,15 +75,11 @@ impl NearestTwo {
             return Err(MatchError::ZeroTile);
         }
         let padded_dim = dim.next_multiple_of(DIM_PAD);
-        let tile_rows = tile.next_multiple_of(ROW_PAD);
+        let tile_rows = tile.next_multiple_of(BLOCK);
         let groups = max_queries.div_ceil(GROUP);
+        let blocks = tile_rows / BLOCK;
         let f32_kernel = kernel::f32_kernels()[0];
         let int_kernel = kernel::int_kernels()[0];
-        let (i16_len, i8_len) = match int_kernel.kernel {
-            IntKernel::Plain16(_) | IntKernel::Pairs16(_) => (tile_rows * padded_dim, 0),
-            IntKernel::Quads8(_) => (0, tile_rows * padded_dim),
-        };
-        let query_len = groups * GROUP * padded_dim;
         Ok(Self {
             dim,
             padded_dim,
@@ -93,13 +87,10 @@ impl NearestTwo {
             tile_rows,
             f32_kernel,
             int_kernel,
-            query_f32: vec![0.0; query_len],
-            query_i16: vec![0; if i16_len > 0 { query_len } else { 0 }],
-            query_i8: vec![0; if i8_len > 0 { query_len } else { 0 }],
+            f32: F32Buffers::new(groups, blocks, padded_dim),
+            int: IntBuffers::new(int_kernel.kernel, groups, blocks, padded_dim),
             query_scale: vec![0.0; max_queries],
-            tile_f32: vec![0.0; tile_rows * padded_dim],
-            tile_i16: vec![0; i16_len],
-            tile_i8: vec![0; i8_len],
+            row: vec![0.0; padded_dim],
             top_f32: vec![Top2::EMPTY; groups],
             top_i32: vec![Top2::EMPTY; groups],
             integer: false,
@@ -234,30 +225,20 @@ impl NearestTwo {
     /// Converts rows `offset..offset + count` of `db` into tile rows `at..`.
     fn fill_tile_f32(&mut self, db: DbDescriptors<'_>, offset: usize, count: usize, at: usize) {
         let (dim, padded) = (self.dim, self.padded_dim);
-        let dst = &mut self.tile_f32[at * padded..(at + count) * padded];
         let src = offset * dim..(offset + count) * dim;
         match db {
             DbDescriptors::F32(values) => {
-                for (d, s) in dst
-                    .chunks_exact_mut(padded)
-                    .zip(values[src].chunks_exact(dim))
-                {
-                    d[..dim].copy_from_slice(s);
+                for (slot, row) in (at..).zip(values[src].chunks_exact(dim)) {
+                    self.f32.set_row(padded, slot, row);
                 }
             }
             DbDescriptors::F16(values) => {
                 let convert = self.f32_kernel.convert;
-                if dim == padded {
-                    // SAFETY: the kernel list holds only converters this CPU runs; equal lengths.
-                    unsafe { convert(&values[src], dst) };
-                } else {
-                    for (d, s) in dst
-                        .chunks_exact_mut(padded)
-                        .zip(values[src].chunks_exact(dim))
-                    {
-                        // SAFETY: as above.
-                        unsafe { convert(s, &mut d[..dim]) };
-                    }
+                for (slot, row) in (at..).zip(values[src].chunks_exact(dim)) {
+                    // SAFETY: the kernel list holds only converters this CPU runs; equal
+                    // lengths.
+                    unsafe { convert(row, &mut self.row[..dim]) };
+                    self.f32.set_row(padded, slot, &self.row[..dim]);
                 }
             }
             // Not called for i8 databases.
@@ -265,43 +246,26 @@ impl NearestTwo {
         }
     }
 
-    /// i8 rows into the integer tile (widened to i16 unless the kernel reads i8).
+    /// i8 rows into the integer tile.
     fn fill_tile_int(&mut self, db: DbDescriptors<'_>, offset: usize, count: usize, at: usize) {
         let DbDescriptors::I8 { data, .. } = db else {
             return;
         };
-        let (dim, padded) = (self.dim, self.padded_dim);
-        let src = &data[offset * dim..(offset + count) * dim];
-        let rows = at * padded..(at + count) * padded;
-        if let IntKernel::Quads8(_) = self.int_kernel.kernel {
-            for (d, s) in self.tile_i8[rows]
-                .chunks_exact_mut(padded)
-                .zip(src.chunks_exact(dim))
-            {
-                d[..dim].copy_from_slice(s);
-            }
-        } else {
-            for (d, s) in self.tile_i16[rows]
-                .chunks_exact_mut(padded)
-                .zip(src.chunks_exact(dim))
-            {
-                for (d, &s) in d.iter_mut().zip(s) {
-                    *d = i16::from(s);
-                }
-            }
+        let dim = self.dim;
+        for (slot, row) in (at..).zip(data[offset * dim..(offset + count) * dim].chunks_exact(dim))
+        {
+            self.int.set_row(self.padded_dim, slot, row);
         }
     }
 
     fn run_f32(&mut self, group: usize, rows: usize, first_row: u32) {
-        let len = GROUP * self.padded_dim;
-        let padded_rows = rows.next_multiple_of(ROW_PAD);
-        // SAFETY: the kernel list holds only kernels this CPU runs; the slices follow the
-        // `F32Run` contract (tiles hold a multiple of ROW_PAD rows, dim a multiple of DIM_PAD).
+        // SAFETY: the kernel list holds only kernels this CPU runs; the caller keeps
+        // `first_row + rows` below u32::MAX.
         unsafe {
-            (self.f32_kernel.run)(
-                &self.query_f32[group * len..(group + 1) * len],
-                &self.tile_f32[..padded_rows * self.padded_dim],
+            self.f32.run(
+                self.f32_kernel,
                 self.padded_dim,
+                group,
                 rows,
                 first_row,
                 &mut self.top_f32[group],
@@ -310,87 +274,53 @@ impl NearestTwo {
     }
 
     fn run_int(&mut self, group: usize, rows: usize, first_row: u32) {
-        let len = GROUP * self.padded_dim;
-        let queries = group * len..(group + 1) * len;
-        let tile = ..rows.next_multiple_of(ROW_PAD) * self.padded_dim;
-        let top = &mut self.top_i32[group];
         // SAFETY: as in `run_f32`.
         unsafe {
-            match self.int_kernel.kernel {
-                IntKernel::Plain16(run) | IntKernel::Pairs16(run) => run(
-                    &self.query_i16[queries],
-                    &self.tile_i16[tile],
-                    self.padded_dim,
-                    rows,
-                    first_row,
-                    top,
-                ),
-                IntKernel::Quads8(run) => run(
-                    &self.query_i8[queries],
-                    &self.tile_i8[tile],
-                    self.padded_dim,
-                    rows,
-                    first_row,
-                    top,
-                ),
-            }
+            self.int.run(
+                self.int_kernel.kernel,
+                self.padded_dim,
+                group,
+                rows,
+                first_row,
+                &mut self.top_i32[group],
+            );
         }
     }
 
-    /// Transposes queries into `[padded_dim][GROUP]` groups; lanes past `queries` in the
-    /// last group are zeroed (their results are never read).
+    /// Packs the queries into groups; lanes past `queries` in the last group are zeroed
+    /// (their results are never read).
     fn pack_queries_f32(&mut self, query: &[f32], queries: usize) {
         let (dim, padded) = (self.dim, self.padded_dim);
-        let groups = queries.div_ceil(GROUP);
-        for (g, block) in self.query_f32[..groups * GROUP * padded]
-            .chunks_exact_mut(GROUP * padded)
-            .enumerate()
-        {
-            for lane in 0..GROUP {
-                let q = g * GROUP + lane;
-                let src = query.get(q * dim..(q + 1) * dim).filter(|_| q < queries);
-                for k in 0..dim {
-                    block[k * GROUP + lane] = src.map_or(0.0, |s| s[k]);
-                }
+        for q in 0..queries.div_ceil(GROUP) * GROUP {
+            match query.get(q * dim..(q + 1) * dim).filter(|_| q < queries) {
+                Some(values) => self.f32.set_query(padded, q, values.iter().copied()),
+                None => self.f32.set_query(padded, q, std::iter::repeat_n(0.0, dim)),
             }
         }
     }
 
-    /// Symmetric per-query quantisation to −127..=127 in the integer kernel's layout. A
-    /// query of all zeros (or without finite values) gets scale 0 and scores 0 everywhere.
+    /// Symmetric per-query quantisation to −127..=127. A query of all zeros (or without
+    /// finite values) gets scale 0 and scores 0 everywhere.
     fn pack_queries_int(&mut self, query: &[f32], queries: usize) {
         let (dim, padded) = (self.dim, self.padded_dim);
-        let groups = queries.div_ceil(GROUP);
-        let layout = self.int_kernel.kernel;
-        for g in 0..groups {
-            let base = g * GROUP * padded;
-            for lane in 0..GROUP {
-                let q = g * GROUP + lane;
-                let src = query.get(q * dim..(q + 1) * dim).filter(|_| q < queries);
-                let inverse = match src {
-                    Some(src) => {
-                        let max_abs = src.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-                        let scale = if max_abs.is_finite() && max_abs > 0.0 {
-                            max_abs / I8_LEVELS
-                        } else {
-                            0.0
-                        };
-                        self.query_scale[q] = scale;
-                        if scale > 0.0 { 1.0 / scale } else { 0.0 }
-                    }
-                    None => 0.0,
-                };
-                for k in 0..dim {
-                    let value = src.map_or(0.0, |s| s[k]);
-                    // `as` saturates and maps NaN to 0; the clamp keeps the range symmetric.
-                    let level = (value * inverse).round().clamp(-I8_LEVELS, I8_LEVELS) as i8;
-                    let at = base + layout.query_index(k, lane);
-                    match layout {
-                        IntKernel::Quads8(_) => self.query_i8[at] = level,
-                        _ => self.query_i16[at] = i16::from(level),
-                    }
-                }
-            }
+        for q in 0..queries.div_ceil(GROUP) * GROUP {
+            let Some(values) = query.get(q * dim..(q + 1) * dim).filter(|_| q < queries) else {
+                self.int.set_query(padded, q, std::iter::repeat_n(0, dim));
+                continue;
+            };
+            let max_abs = values.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let scale = if max_abs.is_finite() && max_abs > 0.0 {
+                max_abs / I8_LEVELS
+            } else {
+                0.0
+            };
+            self.query_scale[q] = scale;
+            let inverse = if scale > 0.0 { 1.0 / scale } else { 0.0 };
+            // `as` saturates and maps NaN to 0; the clamp keeps the range symmetric.
+            let levels = values
+                .iter()
+                .map(|&v| (v * inverse).round().clamp(-I8_LEVELS, I8_LEVELS) as i8);
+            self.int.set_query(padded, q, levels);
         }
     }
 }

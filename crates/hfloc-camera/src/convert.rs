@@ -11,6 +11,50 @@ use zune_jpeg::zune_core::bytestream::ZCursor;
 use zune_jpeg::zune_core::colorspace::ColorSpace;
 use zune_jpeg::zune_core::options::DecoderOptions;
 
+/// Camera pixel formats the V4L2 source converts to grayscale.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PixelFormat {
+    /// 8-bit luma, copied.
+    Grey,
+    /// Packed 4:2:2, luma taken.
+    Yuyv,
+    /// Motion JPEG, decoded to luma (allocates per frame inside the decoder).
+    Mjpeg,
+}
+
+impl PixelFormat {
+    /// The V4L2 fourcc.
+    pub fn fourcc(self) -> [u8; 4] {
+        match self {
+            Self::Grey => *b"GREY",
+            Self::Yuyv => *b"YUYV",
+            Self::Mjpeg => *b"MJPG",
+        }
+    }
+
+    /// The name configs and messages use (`GREY`, `YUYV`, `MJPEG`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Grey => "GREY",
+            Self::Yuyv => "YUYV",
+            Self::Mjpeg => "MJPEG",
+        }
+    }
+}
+
+impl std::str::FromStr for PixelFormat {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, String> {
+        [Self::Grey, Self::Yuyv, Self::Mjpeg]
+            .into_iter()
+            .find(|format| format.name() == text)
+            .ok_or_else(|| {
+                format!("unknown pixel format `{text}`, expected one of GREY, YUYV, MJPEG")
+            })
+    }
+}
+
 /// Why a driver buffer could not be turned into a frame. Constructing one does not allocate
 /// except for [`ConvertError::Jpeg`], which carries the decoder's message.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -202,6 +246,18 @@ impl MjpegDecoder {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pixel_format_names_round_trip_and_unknown_ones_list_the_known() {
+        for format in [PixelFormat::Grey, PixelFormat::Yuyv, PixelFormat::Mjpeg] {
+            assert_eq!(format.name().parse(), Ok(format));
+        }
+        let error = "RGB3".parse::<PixelFormat>().unwrap_err();
+        assert!(
+            error.contains("`RGB3`") && error.contains("GREY"),
+            "{error}"
+        );
+    }
 
     #[test]
     fn grey_copy_drops_row_padding() {

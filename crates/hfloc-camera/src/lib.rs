@@ -14,14 +14,14 @@
 //!   drops, never blocks, when the output is slow.
 //! - [`run_loop`] ties them together: capture on its own thread, latest-frame hand-over
 //!   through capacity-1 channels, deadlines, statistics ([`LoopReport`]).
-//! - [`BoardConfig`] reads `firmware-config/*.toml`; [`RunPlan`] resolves it (plus command-line
-//!   overrides) into a ready source, sink and the paths the localizer needs.
+//!
+//! Everything here takes plain typed parameters ([`LoopConfig`], [`ReplayOptions`],
+//! `V4l2Options`, [`SinkTarget`]); the board TOML schema and the run plan built from it live
+//! on top, in `hfloc-board`.
 
-pub mod config;
 pub mod convert;
 pub mod frame;
 pub mod pipeline;
-pub mod plan;
 pub mod platform;
 pub mod processor;
 pub mod sink;
@@ -30,20 +30,16 @@ pub mod stats;
 #[cfg(feature = "v4l2")]
 pub mod v4l2;
 
-pub use config::{
-    BoardConfig, CameraConfig, ConfigError, IntrinsicsConfig, MapConfig, ModelConfig, PixelFormat,
-    ReplayConfig, RuntimeConfig, SinkConfig, SinkTarget,
-};
+pub use convert::PixelFormat;
 pub use frame::{FrameFormat, GrayFrame};
 pub use pipeline::{Backoff, LatencySummary, LoopConfig, LoopEnd, LoopError, LoopReport, run_loop};
-pub use plan::{CameraIntrinsics, PlanError, RunOverrides, RunPlan, SourceSpec};
 pub use platform::{install_stop_signals, pin_current_thread};
 pub use processor::{
     FrameContext, FrameOutcome, FrameProcessor, PoseRecord, PoseStatus, TemporalPrior,
 };
 pub use sink::{
-    JsonLine, MemorySink, PoseSink, SinkError, SinkOutcome, SinkStats, UdpSink, WriterSink,
-    format_json_line, open_sink,
+    JsonLine, MemorySink, PoseSink, SinkError, SinkOutcome, SinkStats, SinkTarget, UdpSink,
+    WriterSink, format_json_line, open_sink,
 };
 pub use source::{FrameSource, ReplayOptions, ReplaySize, ReplaySource, SourceError};
 #[cfg(feature = "v4l2")]

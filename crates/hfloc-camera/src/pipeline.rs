@@ -18,7 +18,6 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, Sender, TryRecvError, TrySendError};
 
-use crate::config::RuntimeConfig;
 use crate::frame::GrayFrame;
 use crate::processor::{
     FrameContext, FrameOutcome, FrameProcessor, PoseRecord, PoseStatus, TemporalPrior,
@@ -64,19 +63,6 @@ impl Default for LoopConfig {
             frame_budget: Duration::from_millis(50),
             log_every_frames: 100,
             backoff: Backoff::default(),
-        }
-    }
-}
-
-impl LoopConfig {
-    pub fn from_runtime(runtime: &RuntimeConfig) -> Self {
-        Self {
-            frame_budget: runtime.frame_budget(),
-            log_every_frames: runtime.log_every_frames,
-            backoff: Backoff {
-                initial: Duration::from_millis(runtime.backoff_initial_ms),
-                max: Duration::from_millis(runtime.backoff_max_ms),
-            },
         }
     }
 }

@@ -16,7 +16,6 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, Sender, TryRecvError, TrySendError};
 
-use crate::config::SinkTarget;
 use crate::processor::{PoseRecord, PoseStatus};
 
 /// Longest JSON line; a record needs at most about 300 bytes.
@@ -140,6 +139,45 @@ pub fn format_json_line(record: &PoseRecord, out: &mut JsonLine) -> std::fmt::Re
         ",\"prior\":{},\"latency_us\":{}}}",
         record.used_prior, record.latency_us
     )
+}
+
+/// Where poses go: `stdout`, `file:PATH` or `udp:HOST:PORT`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum SinkTarget {
+    Stdout,
+    File(PathBuf),
+    /// `HOST:PORT`, resolved when the sink opens.
+    Udp(String),
+}
+
+impl std::str::FromStr for SinkTarget {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, String> {
+        if text == "stdout" {
+            return Ok(Self::Stdout);
+        }
+        if let Some(path) = text.strip_prefix("file:") {
+            if path.is_empty() {
+                return Err("`file:` needs a path, e.g. `file:poses.jsonl`".to_owned());
+            }
+            return Ok(Self::File(PathBuf::from(path)));
+        }
+        if let Some(address) = text.strip_prefix("udp:") {
+            let port_ok = address.rsplit_once(':').is_some_and(|(host, port)| {
+                !host.is_empty() && port.parse::<u16>().is_ok_and(|p| p != 0)
+            });
+            if !port_ok {
+                return Err(format!(
+                    "`udp:{address}` needs HOST:PORT, e.g. `udp:192.168.1.10:9000`"
+                ));
+            }
+            return Ok(Self::Udp(address.to_owned()));
+        }
+        Err(format!(
+            "`{text}` is not a sink; use `stdout`, `file:PATH` or `udp:HOST:PORT`"
+        ))
+    }
 }
 
 /// Why a sink could not be opened.
@@ -486,6 +524,24 @@ impl PoseSink for MemorySink {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sink_strings_parse() {
+        assert_eq!(
+            "file:/tmp/p.jsonl".parse(),
+            Ok(SinkTarget::File(PathBuf::from("/tmp/p.jsonl")))
+        );
+        assert_eq!(
+            "udp:127.0.0.1:9000".parse(),
+            Ok(SinkTarget::Udp("127.0.0.1:9000".to_owned()))
+        );
+        assert_eq!(
+            "udp:[::1]:9000".parse(),
+            Ok(SinkTarget::Udp("[::1]:9000".to_owned()))
+        );
+        assert!("file:".parse::<SinkTarget>().is_err());
+        assert!("udp:host:0".parse::<SinkTarget>().is_err());
+    }
 
     fn localized_record() -> PoseRecord {
         PoseRecord {

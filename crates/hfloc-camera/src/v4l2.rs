@@ -19,8 +19,7 @@ use v4l::video::Capture;
 use v4l::video::capture::Parameters;
 use v4l::{Device, Format, FourCC};
 
-use crate::config::{CameraConfig, PixelFormat};
-use crate::convert::{MjpegDecoder, grey_to_gray, yuyv_to_gray};
+use crate::convert::{MjpegDecoder, PixelFormat, grey_to_gray, yuyv_to_gray};
 use crate::frame::{FrameFormat, GrayFrame};
 use crate::platform::monotonic_now_ns;
 use crate::source::{FrameSource, SourceError};
@@ -37,20 +36,6 @@ pub struct V4l2Options {
     pub buffers: u32,
     /// A dequeue waiting longer counts as [`SourceError::Timeout`].
     pub timeout: Duration,
-}
-
-impl V4l2Options {
-    pub fn from_camera(camera: &CameraConfig) -> Self {
-        Self {
-            device: camera.device.clone(),
-            format: camera.format,
-            width: camera.width,
-            height: camera.height,
-            fps: camera.fps,
-            buffers: camera.buffers,
-            timeout: Duration::from_millis(camera.timeout_ms),
-        }
-    }
 }
 
 /// An open, streaming device.

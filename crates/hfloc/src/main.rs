@@ -38,7 +38,7 @@ struct RunArgs {
     config: PathBuf,
     /// Frame source overriding the config: `camera`, `v4l2:/dev/videoN` or `replay:<dir|list>`.
     #[arg(long)]
-    source: Option<hfloc_camera::SourceSpec>,
+    source: Option<hfloc_board::SourceSpec>,
     #[arg(long)]
     map: Option<PathBuf>,
     #[arg(long)]
@@ -173,8 +173,8 @@ fn run(args: &RunArgs) -> Result<()> {
     use std::sync::Arc;
     use std::sync::atomic::AtomicBool;
 
-    let config = hfloc_camera::BoardConfig::load(&args.config)?;
-    let overrides = hfloc_camera::RunOverrides {
+    let config = hfloc_board::BoardConfig::load(&args.config)?;
+    let overrides = hfloc_board::RunOverrides {
         source: args.source.clone(),
         map: args.map.clone(),
         model: args.model.clone(),
@@ -182,7 +182,7 @@ fn run(args: &RunArgs) -> Result<()> {
         sink: args.sink.clone(),
         frames: args.frames,
     };
-    let mut plan = hfloc_camera::RunPlan::prepare(config, overrides)?;
+    let mut plan = hfloc_board::RunPlan::prepare(config, overrides)?;
     plan.pin_cores()?;
     if !hfloc_net::arena::reserve(args.arena_mib << 20) {
         bail!("cannot reserve a {} MiB frame arena", args.arena_mib);

@@ -8,9 +8,21 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use hfloc_camera::{Backoff, LoopConfig, PixelFormat, SinkTarget};
 use serde::Deserialize;
 
 use crate::plan::CameraIntrinsics;
+
+/// Reads a string and parses it with the camera crate's own `FromStr`, so the TOML schema
+/// and the command line accept exactly the same spellings.
+fn parsed<'de, D, T>(deserializer: D) -> Result<T, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: std::str::FromStr<Err = String>,
+{
+    let text = String::deserialize(deserializer)?;
+    text.parse().map_err(serde::de::Error::custom)
+}
 
 /// Why a configuration was refused.
 #[derive(Debug, thiserror::Error)]
@@ -44,39 +56,6 @@ impl ConfigError {
     }
 }
 
-/// Camera pixel formats the V4L2 source converts to grayscale.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-pub enum PixelFormat {
-    /// 8-bit luma, copied.
-    #[serde(rename = "GREY")]
-    Grey,
-    /// Packed 4:2:2, luma taken.
-    #[serde(rename = "YUYV")]
-    Yuyv,
-    /// Motion JPEG, decoded to luma (allocates per frame inside the decoder).
-    #[serde(rename = "MJPEG")]
-    Mjpeg,
-}
-
-impl PixelFormat {
-    /// The V4L2 fourcc.
-    pub fn fourcc(self) -> [u8; 4] {
-        match self {
-            Self::Grey => *b"GREY",
-            Self::Yuyv => *b"YUYV",
-            Self::Mjpeg => *b"MJPG",
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Grey => "GREY",
-            Self::Yuyv => "YUYV",
-            Self::Mjpeg => "MJPEG",
-        }
-    }
-}
-
 fn default_buffers() -> u32 {
     4
 }
@@ -91,6 +70,8 @@ fn default_timeout_ms() -> u64 {
 pub struct CameraConfig {
     /// Device node, e.g. `/dev/video0`.
     pub device: PathBuf,
+    /// `GREY`, `YUYV` or `MJPEG`.
+    #[serde(deserialize_with = "parsed")]
     pub format: PixelFormat,
     pub width: u32,
     pub height: u32,
@@ -102,6 +83,22 @@ pub struct CameraConfig {
     /// A dequeue waiting longer than this counts as a camera timeout.
     #[serde(default = "default_timeout_ms")]
     pub timeout_ms: u64,
+}
+
+impl CameraConfig {
+    /// What the V4L2 source asks the driver for.
+    #[cfg(feature = "v4l2")]
+    pub fn v4l2_options(&self) -> hfloc_camera::V4l2Options {
+        hfloc_camera::V4l2Options {
+            device: self.device.clone(),
+            format: self.format,
+            width: self.width,
+            height: self.height,
+            fps: self.fps,
+            buffers: self.buffers,
+            timeout: Duration::from_millis(self.timeout_ms),
+        }
+    }
 }
 
 /// `[intrinsics]`: exactly one of a COLMAP `cameras.txt` line or a `cameras.txt` file.
@@ -172,53 +169,17 @@ impl RuntimeConfig {
     pub fn frame_budget(&self) -> Duration {
         Duration::from_millis(self.frame_budget_ms)
     }
-}
 
-/// Where poses go: `stdout`, `file:PATH` or `udp:HOST:PORT`.
-#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
-#[serde(try_from = "String")]
-pub enum SinkTarget {
-    Stdout,
-    File(PathBuf),
-    /// `HOST:PORT`, resolved when the sink opens.
-    Udp(String),
-}
-
-impl std::str::FromStr for SinkTarget {
-    type Err = String;
-
-    fn from_str(text: &str) -> Result<Self, String> {
-        if text == "stdout" {
-            return Ok(Self::Stdout);
+    /// The camera loop's settings.
+    pub fn loop_config(&self) -> LoopConfig {
+        LoopConfig {
+            frame_budget: self.frame_budget(),
+            log_every_frames: self.log_every_frames,
+            backoff: Backoff {
+                initial: Duration::from_millis(self.backoff_initial_ms),
+                max: Duration::from_millis(self.backoff_max_ms),
+            },
         }
-        if let Some(path) = text.strip_prefix("file:") {
-            if path.is_empty() {
-                return Err("`file:` needs a path, e.g. `file:poses.jsonl`".to_owned());
-            }
-            return Ok(Self::File(PathBuf::from(path)));
-        }
-        if let Some(address) = text.strip_prefix("udp:") {
-            let port_ok = address.rsplit_once(':').is_some_and(|(host, port)| {
-                !host.is_empty() && port.parse::<u16>().is_ok_and(|p| p != 0)
-            });
-            if !port_ok {
-                return Err(format!(
-                    "`udp:{address}` needs HOST:PORT, e.g. `udp:192.168.1.10:9000`"
-                ));
-            }
-            return Ok(Self::Udp(address.to_owned()));
-        }
-        Err(format!(
-            "`{text}` is not a sink; use `stdout`, `file:PATH` or `udp:HOST:PORT`"
-        ))
-    }
-}
-
-impl TryFrom<String> for SinkTarget {
-    type Error = String;
-
-    fn try_from(text: String) -> Result<Self, String> {
-        text.parse()
     }
 }
 
@@ -226,6 +187,8 @@ impl TryFrom<String> for SinkTarget {
 #[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SinkConfig {
+    /// `stdout`, `file:PATH` or `udp:HOST:PORT`.
+    #[serde(deserialize_with = "parsed")]
     pub target: SinkTarget,
 }
 
@@ -608,24 +571,6 @@ target = "stdout"
         let (key, message) =
             key_of(&VALID.replace("target = \"stdout\"", "target = \"udp:localhost\""));
         assert_eq!(key, "sink.target", "{message}");
-    }
-
-    #[test]
-    fn sink_strings_parse() {
-        assert_eq!(
-            "file:/tmp/p.jsonl".parse(),
-            Ok(SinkTarget::File(PathBuf::from("/tmp/p.jsonl")))
-        );
-        assert_eq!(
-            "udp:127.0.0.1:9000".parse(),
-            Ok(SinkTarget::Udp("127.0.0.1:9000".to_owned()))
-        );
-        assert_eq!(
-            "udp:[::1]:9000".parse(),
-            Ok(SinkTarget::Udp("[::1]:9000".to_owned()))
-        );
-        assert!("file:".parse::<SinkTarget>().is_err());
-        assert!("udp:host:0".parse::<SinkTarget>().is_err());
     }
 
     #[test]

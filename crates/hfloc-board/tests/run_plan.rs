@@ -2,18 +2,36 @@
 //! source over a real scene with the scene's own intrinsics, and a short run to a file sink.
 #![allow(clippy::unwrap_used)]
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-use common::SleepingProcessor;
-use hfloc_camera::pipeline::LoopEnd;
-use hfloc_camera::plan::PlanError;
+use hfloc_board::{BoardConfig, ConfigError, PlanError, RunOverrides, RunPlan, SourceSpec};
 use hfloc_camera::{
-    BoardConfig, ConfigError, FrameFormat, RunOverrides, RunPlan, SinkTarget, SourceSpec, run_loop,
+    FrameContext, FrameFormat, FrameOutcome, FrameProcessor, GrayFrame, LoopEnd, SinkTarget,
+    run_loop,
 };
+
+/// The Strecha fountain-P11 images (11 JPEGs, 1024x683), from `../shared/datasets`.
+fn fountain_images() -> PathBuf {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/datasets/strecha/fountain-P11/images");
+    assert!(
+        path.is_dir(),
+        "dataset missing: {} (shared/ must sit beside the repository)",
+        path.display()
+    );
+    path
+}
+
+/// Localizes nothing: the plan's source and sink are under test, not a localizer.
+struct NoPose;
+
+impl FrameProcessor for NoPose {
+    fn process(&mut self, _: &GrayFrame, _: &FrameContext) -> FrameOutcome {
+        FrameOutcome::failed()
+    }
+}
 
 fn board(name: &str) -> BoardConfig {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -46,7 +64,7 @@ fn files() -> Files {
 
 fn overrides(files: &Files) -> RunOverrides {
     RunOverrides {
-        source: Some(SourceSpec::Replay(common::fountain_images())),
+        source: Some(SourceSpec::Replay(fountain_images())),
         map: Some(files.map.clone()),
         model: Some(files.model.clone()),
         global_model: None,
@@ -130,7 +148,7 @@ fn replaying_a_scene_uses_its_intrinsics_and_streams_to_the_file_sink() {
     assert_eq!((plan.intrinsics.width, plan.intrinsics.height), (1024, 683));
     assert_eq!(plan.loop_config.frame_budget, Duration::from_millis(100));
 
-    let mut processor = SleepingProcessor::new(Duration::ZERO, 32);
+    let mut processor = NoPose;
     let stop = AtomicBool::new(false);
     let report = run_loop(
         &plan.loop_config,

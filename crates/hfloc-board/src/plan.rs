@@ -1,15 +1,16 @@
 //! From a board config and command-line overrides to a ready source and sink: what
 //! `hfloc run --config <file> [--source ...] [--map ...] [--model ...] [--global-model ...]
-//! [--frames N]` does before it builds the localizer and calls [`crate::run_loop`].
+//! [--frames N]` does before it builds the localizer and calls [`hfloc_camera::run_loop`].
 
 use std::path::{Path, PathBuf};
 
-use crate::config::{BoardConfig, ConfigError, SinkTarget};
-use crate::frame::FrameFormat;
-use crate::pipeline::LoopConfig;
-use crate::platform::{PinError, pin_current_thread};
-use crate::sink::{PoseSink, SinkError, open_sink};
-use crate::source::{FrameSource, ReplayOptions, ReplaySize, ReplaySource, SourceError};
+use hfloc_camera::platform::{PinError, pin_current_thread};
+use hfloc_camera::{
+    FrameFormat, FrameSource, LoopConfig, PoseSink, ReplayOptions, ReplaySize, ReplaySource,
+    SinkError, SinkTarget, SourceError, open_sink,
+};
+
+use crate::config::{BoardConfig, ConfigError};
 
 /// A COLMAP camera: one `cameras.txt` line, `CAMERA_ID MODEL WIDTH HEIGHT PARAMS...`.
 /// Feed it to `hfloc_core::camera::Camera::from_colmap(model, width, height, params)`, then
@@ -332,7 +333,7 @@ impl RunPlan {
             );
         }
         let sink = open_sink(&config.sink.target)?;
-        let loop_config = LoopConfig::from_runtime(&config.runtime);
+        let loop_config = config.runtime.loop_config();
         Ok(Self {
             config,
             source,
@@ -365,11 +366,11 @@ fn open_v4l2(
     config: &BoardConfig,
     device: Option<PathBuf>,
 ) -> Result<Box<dyn FrameSource>, PlanError> {
-    let mut options = crate::v4l2::V4l2Options::from_camera(&config.camera);
+    let mut options = config.camera.v4l2_options();
     if let Some(device) = device {
         options.device = device;
     }
-    Ok(Box::new(crate::v4l2::V4l2Source::open(options)?))
+    Ok(Box::new(hfloc_camera::V4l2Source::open(options)?))
 }
 
 #[cfg(not(feature = "v4l2"))]

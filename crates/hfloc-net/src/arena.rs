@@ -15,6 +15,15 @@
 //! slots fill up, and the overflow goes to the system allocator where [`thread_stats`] counts
 //! it. Run a warm-up frame before measuring so one-time caches are made then.
 //!
+//! Any number of threads may be inside scopes at once; they share the current slot (the bump
+//! pointer moves under compare-and-swap). Entering is one atomic step on a word holding the
+//! number of threads in scope and a "rewinding" bit: the thread that finds it at zero sets the
+//! bit, rewinds, and clears it, and a thread arriving meanwhile waits those few instructions
+//! before it counts itself in, so no thread ever allocates in a slot being rewound. Only the
+//! thread that called [`scope`] is in it: threads it hands work to (tract's matmul workers
+//! with `threads > 1`) allocate from the system allocator, and may free region blocks, which
+//! is bookkeeping from any thread.
+//!
 //! Without [`reserve`] (or when `FrameArena` is not the global allocator) scopes cost two
 //! atomic operations and change nothing.
 
@@ -32,7 +41,10 @@ static SLOT_SIZE: AtomicUsize = AtomicUsize::new(0);
 static CURRENT: AtomicUsize = AtomicUsize::new(0);
 static OFFSET: [AtomicUsize; SLOTS] = [const { AtomicUsize::new(0) }; SLOTS];
 static LIVE: [AtomicUsize; SLOTS] = [const { AtomicUsize::new(0) }; SLOTS];
+/// Threads inside a scope, plus [`REWINDING`] while the first of them moves to a free slot.
 static ACTIVE_SCOPES: AtomicUsize = AtomicUsize::new(0);
+/// Set in [`ACTIVE_SCOPES`] while a slot is being rewound; nobody else enters meanwhile.
+const REWINDING: usize = 1 << (usize::BITS - 1);
 static HIGH_WATER: AtomicUsize = AtomicUsize::new(0);
 
 thread_local! {
@@ -113,23 +125,7 @@ pub fn reserve(bytes: usize) -> bool {
 pub fn scope<R>(f: impl FnOnce() -> R) -> R {
     let outermost = SCOPE_DEPTH.try_with(|d| d.get() == 0).unwrap_or(false);
     if outermost {
-        if ACTIVE_SCOPES
-            .compare_exchange(0, 1, Ordering::AcqRel, Ordering::Acquire)
-            .is_ok()
-        {
-            // Nobody else can allocate in the region now: move to the next slot with no live
-            // block and rewind it; if none is free, keep filling the current one.
-            let current = CURRENT.load(Ordering::Acquire);
-            if let Some(next) = (1..=SLOTS)
-                .map(|k| (current + k) % SLOTS)
-                .find(|&k| LIVE[k].load(Ordering::Acquire) == 0)
-            {
-                OFFSET[next].store(0, Ordering::Release);
-                CURRENT.store(next, Ordering::Release);
-            }
-        } else {
-            ACTIVE_SCOPES.fetch_add(1, Ordering::AcqRel);
-        }
+        enter();
     }
     let _ = SCOPE_DEPTH.try_with(|d| d.set(d.get() + 1));
     struct Exit(bool);
@@ -143,6 +139,50 @@ pub fn scope<R>(f: impl FnOnce() -> R) -> R {
     }
     let _exit = Exit(outermost);
     f()
+}
+
+/// Counts this thread into the scopes in one atomic step; the first one in (count zero)
+/// rewinds a free slot first, and whoever arrives during the rewind waits for it.
+fn enter() {
+    let mut state = ACTIVE_SCOPES.load(Ordering::Acquire);
+    let mut waited = 0u32;
+    loop {
+        if state & REWINDING != 0 {
+            // A rewind is a handful of atomic operations; yield only if its thread was
+            // preempted in the middle.
+            waited += 1;
+            if waited.is_multiple_of(64) {
+                std::thread::yield_now();
+            } else {
+                std::hint::spin_loop();
+            }
+            state = ACTIVE_SCOPES.load(Ordering::Acquire);
+            continue;
+        }
+        let next = if state == 0 { REWINDING | 1 } else { state + 1 };
+        match ACTIVE_SCOPES.compare_exchange_weak(state, next, Ordering::AcqRel, Ordering::Acquire)
+        {
+            Ok(_) => break,
+            Err(actual) => state = actual,
+        }
+    }
+    if state == 0 {
+        rewind();
+        ACTIVE_SCOPES.fetch_and(!REWINDING, Ordering::AcqRel);
+    }
+}
+
+/// Moves to the next slot with no live block and rewinds it; if none is free, keeps filling
+/// the current one. Only called with [`REWINDING`] set and no other thread in a scope.
+fn rewind() {
+    let current = CURRENT.load(Ordering::Acquire);
+    if let Some(next) = (1..=SLOTS)
+        .map(|k| (current + k) % SLOTS)
+        .find(|&k| LIVE[k].load(Ordering::Acquire) == 0)
+    {
+        OFFSET[next].store(0, Ordering::Release);
+        CURRENT.store(next, Ordering::Release);
+    }
 }
 
 /// The slot holding `p`, if `p` is in the region.
@@ -252,5 +292,80 @@ unsafe impl GlobalAlloc for FrameArena {
         count_system();
         // SAFETY: `p` is not in the region, so `System` allocated it with `layout`.
         unsafe { System.realloc(p, layout, new_size) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BLOCK: usize = 64;
+
+    /// One region block, from inside a scope.
+    fn block() -> Option<(*mut u8, usize)> {
+        // SAFETY: non-zero size, power-of-two alignment.
+        let layout = unsafe { Layout::from_size_align_unchecked(BLOCK, 8) };
+        let p = bump(layout);
+        slot_of(p).map(|slot| (p, slot))
+    }
+
+    /// Fills a block with `tag`, gives the other threads a moment, and reports whether the
+    /// block still holds only `tag` (it would not if another thread had the same bytes).
+    fn still_mine(p: *mut u8, tag: u8) -> bool {
+        // SAFETY: `p` is a live region block of BLOCK bytes owned by this thread.
+        let bytes = unsafe { std::slice::from_raw_parts_mut(p, BLOCK) };
+        bytes.fill(tag);
+        for _ in 0..16 {
+            std::hint::spin_loop();
+        }
+        bytes.iter().all(|&b| b == tag)
+    }
+
+    /// Threads enter and leave scopes as fast as they can while the two other slots are held,
+    /// so every entry that finds no thread in a scope rewinds the very slot the others
+    /// allocate in. Before entering was one atomic step, a thread arriving during that rewind
+    /// counted itself in and allocated at once, and the rewinder then reset the bump pointer
+    /// under its block and handed the same bytes out again.
+    #[test]
+    fn threads_allocating_while_one_rewinds_never_share_a_block() {
+        assert!(reserve(3 * 64 * BLOCK));
+        // Hold a block in two slots: each scope moves to a free slot, so the third slot is the
+        // only one left to rewind.
+        let held: Vec<(*mut u8, usize)> = (0..2).filter_map(|_| scope(block)).collect();
+        assert_eq!(held.len(), 2, "the region did not serve the held blocks");
+        assert_ne!(held[0].1, held[1].1);
+
+        let shared = std::sync::atomic::AtomicU64::new(0);
+        let served = std::sync::atomic::AtomicU64::new(0);
+        std::thread::scope(|threads| {
+            for tag in [0x11_u8, 0x22, 0x33, 0x44] {
+                let (shared, served) = (&shared, &served);
+                threads.spawn(move || {
+                    for _ in 0..2_000_000 {
+                        scope(|| {
+                            if let Some((p, slot)) = block() {
+                                served.fetch_add(1, Ordering::Relaxed);
+                                if !still_mine(p, tag) {
+                                    shared.fetch_add(1, Ordering::Relaxed);
+                                }
+                                release(p, slot, BLOCK);
+                            }
+                        });
+                    }
+                });
+            }
+        });
+        for (p, slot) in held {
+            release(p, slot, BLOCK);
+        }
+        assert!(
+            served.load(Ordering::Relaxed) > 0,
+            "the region served nothing"
+        );
+        assert_eq!(
+            shared.load(Ordering::Relaxed),
+            0,
+            "blocks handed to two threads at once"
+        );
     }
 }

@@ -117,15 +117,22 @@ pub struct Localization {
     /// 2D-3D matches in the chosen (or last tried) place.
     pub matches: usize,
     /// Index of the chosen place in retrieval order (0 = best), or of the last one tried.
+    /// When the temporal prior's place gave the pose (`used_temporal_prior`), the index that
+    /// place had in the retrieval of the frame it was first found in.
     pub place: usize,
+    /// Places matched, the temporal prior's included.
     pub places_tried: usize,
     /// Map image index of the best prior frame, if any.
     pub best_prior: Option<u32>,
     /// Map image with the most inlier observations in the chosen place (for figures).
     pub best_reference: Option<u32>,
     pub keypoints: usize,
-    /// The temporal prior's place was tried first.
+    /// The temporal prior's place was tried first (retrieval ran only if it failed).
+    pub tried_temporal_prior: bool,
+    /// The temporal prior's place gave the pose; retrieval was skipped.
     pub used_temporal_prior: bool,
+    /// The deadline passed with places left untried, and they were not tried.
+    pub deadline_hit: bool,
     /// Some capacity was exceeded and input was dropped deterministically.
     pub truncated: bool,
     pub timings: StageTimings,
@@ -164,6 +171,8 @@ pub struct Localizer<'m> {
     ransac: PnpRansac,
     /// Place of the last successful frame, for the temporal prior.
     last_place: Option<Place>,
+    /// That place's index in the retrieval it came from, reported again on a prior hit.
+    last_place_index: usize,
     /// Per reference image, inlier observations in the chosen place (reset per frame).
     reference_votes: Vec<u32>,
     last_correspondences: usize,
@@ -266,6 +275,7 @@ impl<'m> Localizer<'m> {
             points_3d: Vec::with_capacity(max_keypoints),
             ransac,
             last_place: None,
+            last_place_index: 0,
             reference_votes: vec![0; map.n_images()],
             last_correspondences: 0,
             map,
@@ -292,7 +302,8 @@ impl<'m> Localizer<'m> {
         self.last_place = None;
     }
 
-    /// Localizes one 8-bit grayscale frame (`stride` bytes per row) seen by `camera`.
+    /// Localizes one 8-bit grayscale frame (`stride` bytes per row) seen by `camera`, trying
+    /// every retrieved place (up to `max_places`) until one gives a pose.
     pub fn localize(
         &mut self,
         pixels: &[u8],
@@ -300,6 +311,21 @@ impl<'m> Localizer<'m> {
         height: usize,
         stride: usize,
         camera: &Camera,
+    ) -> Result<Localization, LocalizeError> {
+        self.localize_within(pixels, width, height, stride, camera, None)
+    }
+
+    /// [`Self::localize`] within a frame budget: once `deadline` has passed, no further place
+    /// is tried (the first always is) and the result says so (`deadline_hit`). `None` is
+    /// [`Self::localize`].
+    pub fn localize_within(
+        &mut self,
+        pixels: &[u8],
+        width: usize,
+        height: usize,
+        stride: usize,
+        camera: &Camera,
+        deadline: Option<Instant>,
     ) -> Result<Localization, LocalizeError> {
         if (camera.width as usize, camera.height as usize) != (width, height) {
             return Err(LocalizeError::Mismatch(format!(
@@ -323,19 +349,23 @@ impl<'m> Localizer<'m> {
             best_prior: None,
             best_reference: None,
             keypoints: self.features.len(),
+            tried_temporal_prior: false,
             used_temporal_prior: false,
+            deadline_hit: false,
             truncated: false,
             timings,
         };
+        let past_deadline = || deadline.is_some_and(|deadline| Instant::now() >= deadline);
 
         if self.config.temporal_prior
             && let Some(place) = self.last_place.take()
         {
-            result.used_temporal_prior = true;
+            result.tried_temporal_prior = true;
             result.places_tried = 1;
-            let outcome = self.try_place(&place, camera, &mut result)?;
-            if outcome {
+            result.place = self.last_place_index;
+            if self.try_place(&place, camera, &mut result)? {
                 result.status = LocalizeStatus::Localized;
+                result.used_temporal_prior = true;
                 self.last_place = Some(place);
                 return Ok(result);
             }
@@ -359,12 +389,17 @@ impl<'m> Localizer<'m> {
         result.timings.covis_ms = ms(t);
 
         for index in 0..self.places.len().min(self.config.max_places) {
+            if result.places_tried > 0 && past_deadline() {
+                result.deadline_hit = true;
+                break;
+            }
             let place = self.places[index].clone();
             result.place = index;
             result.places_tried += 1;
             if self.try_place(&place, camera, &mut result)? {
                 result.status = LocalizeStatus::Localized;
                 self.last_place = Some(place);
+                self.last_place_index = index;
                 return Ok(result);
             }
         }

@@ -6,12 +6,14 @@ use hfloc_core::camera::Camera;
 use crate::localizer::{LocalizeStatus, Localizer};
 
 /// Localizes each frame the loop hands over; the loop's temporal prior switches the
-/// localizer's own (its place is tried first, retrieval skipped) on and off.
+/// localizer's own (its place is tried first, retrieval skipped) on and off, and the frame's
+/// deadline stops the localizer from trying further places once it has passed.
 #[derive(Debug)]
 pub struct LocalizingProcessor<'m> {
     localizer: Localizer<'m>,
     camera: Camera,
     errors: u64,
+    deadline_hits: u64,
 }
 
 impl<'m> LocalizingProcessor<'m> {
@@ -21,12 +23,18 @@ impl<'m> LocalizingProcessor<'m> {
             localizer,
             camera,
             errors: 0,
+            deadline_hits: 0,
         }
     }
 
     /// Frames whose localization failed with an error (logged), not just without a pose.
     pub fn errors(&self) -> u64 {
         self.errors
+    }
+
+    /// Frames whose deadline passed with places left untried.
+    pub fn deadline_hits(&self) -> u64 {
+        self.deadline_hits
     }
 
     pub fn localizer(&self) -> &Localizer<'m> {
@@ -39,15 +47,17 @@ impl FrameProcessor for LocalizingProcessor<'_> {
         if context.prior.is_none() {
             self.localizer.reset_temporal_prior();
         }
-        let result = self.localizer.localize(
+        let result = self.localizer.localize_within(
             frame.pixels(),
             frame.width() as usize,
             frame.height() as usize,
             frame.stride(),
             &self.camera,
+            Some(context.deadline),
         );
         match result {
             Ok(r) => {
+                self.deadline_hits += u64::from(r.deadline_hit);
                 let (qvec, tvec) = r.pose.to_colmap();
                 let status = match r.status {
                     LocalizeStatus::Localized => PoseStatus::Localized,
@@ -60,7 +70,7 @@ impl FrameProcessor for LocalizingProcessor<'_> {
                     tvec,
                     inliers: r.inliers as u32,
                     place: r.place as u32,
-                    used_prior: r.used_temporal_prior && status == PoseStatus::Localized,
+                    used_prior: r.used_temporal_prior,
                 }
             }
             Err(error) => {

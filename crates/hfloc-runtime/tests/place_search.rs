@@ -1,0 +1,297 @@
+//! Which places the localizer tries, and what it reports about them: the temporal prior (a
+//! hit keeps its place index, a miss is not reported as used) and the frame budget (past the
+//! deadline no further place is tried; without one nothing changes).
+//!
+//! The map is built from the CI test model's own features of two frames, with the global
+//! descriptors swapped: retrieval ranks the wrong image's place first, so the right place is
+//! always the second one tried. Each image sees its own points (two places), and every point
+//! lies on its keypoint's ray from an identity pose, so the right place localizes exactly.
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use half::f16;
+use hfloc_camera::{FrameContext, FrameFormat, FrameProcessor, GrayFrame};
+use hfloc_core::camera::Camera;
+use hfloc_map::map::{BuildParams, MapCamera, MapData, MapImage, ObsDescriptors};
+use hfloc_map::{Map, write_map};
+use hfloc_net::{
+    DetectorConfig, FeatureExtractor, Features, GrayImage, ModelConfig, ModelSet,
+    declared_input_size, load_gray,
+};
+use hfloc_runtime::localizer::{Localization, LocalizeStatus, Localizer, LocalizerConfig};
+use hfloc_runtime::processor::LocalizingProcessor;
+
+/// The fountain-P11 camera; both frames are its 1024x683 images.
+const INTRINSICS: [f64; 4] = [919.83, 921.84, 506.56, 335.43];
+/// PCA output dimension of the test map: the first `K` global components.
+const K: usize = 64;
+/// Keypoints of each frame that become map points.
+const POINTS_PER_IMAGE: usize = 400;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn extractor() -> FeatureExtractor {
+    let model = root().join("build/models/test/hfnet-test-fp32.onnx");
+    assert!(
+        model.is_file(),
+        "{} is missing: run `bash tools/setup.sh` first",
+        model.display()
+    );
+    let (height, width) = declared_input_size(&model).unwrap().unwrap();
+    let config = ModelConfig {
+        height,
+        width,
+        threads: 1,
+    };
+    let models = ModelSet::load(&model, &config, None).unwrap();
+    FeatureExtractor::new(models, DetectorConfig::default()).unwrap()
+}
+
+fn camera() -> Camera {
+    Camera::from_colmap("PINHOLE", 1024, 683, &INTRINSICS).unwrap()
+}
+
+/// The first `K` components of a global descriptor, normalised: what the map's PCA (the
+/// first `K` axes) makes of it.
+fn reduced(global: &[f32]) -> Vec<f16> {
+    let head = &global[..K];
+    let norm = head.iter().map(|v| v * v).sum::<f32>().sqrt();
+    head.iter().map(|v| f16::from_f32(v / norm)).collect()
+}
+
+/// Image `i` observes the first keypoints of `observed[i]` (each its own point, on the
+/// keypoint's ray from an identity pose) and carries the global descriptor of `global[i]`.
+fn map_data(
+    extractor: &FeatureExtractor,
+    observed: [&Features; 2],
+    global: [&Features; 2],
+) -> MapData {
+    let dim = extractor.dim();
+    let global_dim = extractor.global_dim();
+    let layout = extractor.local_layout();
+    let [fx, fy, cx, cy] = INTRINSICS;
+    let mut data = MapData {
+        params: BuildParams {
+            model_name: "place-search".into(),
+            model_xxh3: 0,
+            input_width: layout.width as u32,
+            input_height: layout.height as u32,
+            local_desc_dim: dim as u32,
+            global_desc_dim: global_dim as u32,
+            reduced_global_dim: K as u32,
+            tool_version: "test".into(),
+        },
+        cameras: vec![MapCamera {
+            model: "PINHOLE".into(),
+            width: 1024,
+            height: 683,
+            params: INTRINSICS.to_vec(),
+        }],
+        images: Vec::new(),
+        pca_mean: vec![0.0; global_dim],
+        pca_basis: (0..K * global_dim)
+            .map(|i| {
+                if i % global_dim == i / global_dim {
+                    1.0
+                } else {
+                    0.0
+                }
+            })
+            .collect(),
+        global_descriptors: global.iter().flat_map(|f| reduced(&f.global)).collect(),
+        points_xyz: Vec::new(),
+        point_image_offsets: vec![0],
+        point_image_indices: Vec::new(),
+        obs_point: Vec::new(),
+        obs_xy: Vec::new(),
+        obs_desc: ObsDescriptors::F16(Vec::new()),
+    };
+    let mut descriptors = Vec::new();
+    for (image, features) in observed.iter().enumerate() {
+        let n = features.len().min(POINTS_PER_IMAGE);
+        assert!(n >= 100, "frame {image} has only {n} keypoints");
+        let start = data.obs_point.len() as u32;
+        for (j, &[u, v]) in features.keypoints.iter().take(n).enumerate() {
+            let depth = 4.0 + (j % 5) as f64;
+            let point = data.points_xyz.len() as u32;
+            data.points_xyz.push([
+                ((f64::from(u) - cx) / fx * depth) as f32,
+                ((f64::from(v) - cy) / fy * depth) as f32,
+                depth as f32,
+            ]);
+            data.point_image_indices.push(image as u32);
+            data.point_image_offsets
+                .push(data.point_image_indices.len() as u32);
+            data.obs_point.push(point);
+            data.obs_xy.push([u, v]);
+            descriptors.extend(
+                features.descriptors[j * dim..(j + 1) * dim]
+                    .iter()
+                    .map(|&x| f16::from_f32(x)),
+            );
+        }
+        data.images.push(MapImage {
+            name: format!("frame{image}.jpg"),
+            camera: 0,
+            qvec: [1.0, 0.0, 0.0, 0.0],
+            tvec: [0.0; 3],
+            obs_start: start,
+            obs_end: data.obs_point.len() as u32,
+        });
+    }
+    data.obs_desc = ObsDescriptors::F16(descriptors);
+    data
+}
+
+struct Scene {
+    _dir: tempfile::TempDir,
+    map: Map,
+    /// Observed by image 0, retrieved as image 1.
+    first: GrayImage,
+    /// Observed by image 1, retrieved as image 0.
+    second: GrayImage,
+}
+
+fn scene() -> Scene {
+    let images = root().join("maps/fountain-P11/images");
+    let first = load_gray(&images.join("0000.jpg")).unwrap();
+    let mut second = load_gray(&images.join("0005.jpg")).unwrap();
+    // Upside down, so no descriptor of the second frame resembles one of the first.
+    second.pixels.reverse();
+    let mut extractor = extractor();
+    let mut features = [extractor.new_features(), extractor.new_features()];
+    for (image, out) in [&first, &second].into_iter().zip(&mut features) {
+        extractor
+            .extract(&image.pixels, image.width, image.height, image.width, out)
+            .unwrap();
+    }
+    let [a, b] = &features;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("place-search.hfmap");
+    write_map(&path, &map_data(&extractor, [a, b], [b, a])).unwrap();
+    Scene {
+        map: Map::open(&path).unwrap(),
+        _dir: dir,
+        first,
+        second,
+    }
+}
+
+fn localizer(map: &Map, temporal_prior: bool) -> Localizer<'_> {
+    let config = LocalizerConfig {
+        temporal_prior,
+        ..LocalizerConfig::default()
+    };
+    Localizer::new(map.view(), extractor(), config).unwrap()
+}
+
+fn run(
+    localizer: &mut Localizer<'_>,
+    image: &GrayImage,
+    deadline: Option<Instant>,
+) -> Localization {
+    localizer
+        .localize_within(
+            &image.pixels,
+            image.width,
+            image.height,
+            image.width,
+            &camera(),
+            deadline,
+        )
+        .unwrap()
+}
+
+/// The result without its wall-clock timings, for comparing runs.
+fn untimed(mut result: Localization) -> Localization {
+    result.timings = Default::default();
+    result
+}
+
+#[test]
+fn temporal_prior_is_used_only_when_its_place_gives_the_pose_and_keeps_its_index() {
+    let scene = scene();
+    let mut localizer = localizer(&scene.map, true);
+
+    // No prior yet: the wrongly retrieved place 0 fails, place 1 localizes.
+    let found = run(&mut localizer, &scene.first, None);
+    assert_eq!(found.status, LocalizeStatus::Localized, "{found:?}");
+    assert_eq!((found.place, found.places_tried), (1, 2), "{found:?}");
+    assert!(!found.tried_temporal_prior && !found.used_temporal_prior);
+
+    // Same view: the prior's place gives the pose; it is the place retrieval ranked second.
+    let hit = run(&mut localizer, &scene.first, None);
+    assert_eq!(hit.status, LocalizeStatus::Localized, "{hit:?}");
+    assert!(
+        hit.tried_temporal_prior && hit.used_temporal_prior,
+        "{hit:?}"
+    );
+    assert_eq!((hit.place, hit.places_tried), (1, 1), "{hit:?}");
+
+    // Another view: the prior's place fails, retrieval's second place localizes.
+    let miss = run(&mut localizer, &scene.second, None);
+    assert_eq!(miss.status, LocalizeStatus::Localized, "{miss:?}");
+    assert!(miss.tried_temporal_prior, "{miss:?}");
+    assert!(!miss.used_temporal_prior, "{miss:?}");
+    assert_eq!((miss.place, miss.places_tried), (1, 3), "{miss:?}");
+}
+
+#[test]
+fn past_deadline_stops_after_the_first_place_and_no_deadline_changes_nothing() {
+    let scene = scene();
+    let mut localizer = localizer(&scene.map, false);
+
+    let unlimited = untimed(
+        localizer
+            .localize(
+                &scene.first.pixels,
+                scene.first.width,
+                scene.first.height,
+                scene.first.width,
+                &camera(),
+            )
+            .unwrap(),
+    );
+    assert_eq!(unlimited.status, LocalizeStatus::Localized, "{unlimited:?}");
+    assert_eq!(unlimited.places_tried, 2);
+    assert!(!unlimited.deadline_hit);
+    assert_eq!(untimed(run(&mut localizer, &scene.first, None)), unlimited);
+    let far = Instant::now() + Duration::from_secs(3600);
+    assert_eq!(
+        untimed(run(&mut localizer, &scene.first, Some(far))),
+        unlimited
+    );
+
+    let past = run(&mut localizer, &scene.first, Some(Instant::now()));
+    assert_eq!(past.places_tried, 1, "{past:?}");
+    assert!(past.deadline_hit, "{past:?}");
+    assert_eq!(past.place, 0);
+    assert_eq!(past.status, LocalizeStatus::CoarseOnly, "{past:?}");
+}
+
+#[test]
+fn the_camera_loop_deadline_reaches_the_localizer() {
+    let scene = scene();
+    let mut processor = LocalizingProcessor::new(localizer(&scene.map, true), camera());
+    let mut frame = GrayFrame::new(FrameFormat {
+        width: scene.first.width as u32,
+        height: scene.first.height as u32,
+    });
+    frame.pixels_mut().copy_from_slice(&scene.first.pixels);
+    let in_time = FrameContext {
+        deadline: Instant::now() + Duration::from_secs(3600),
+        prior: None,
+    };
+    processor.process(&frame, &in_time);
+    assert_eq!(processor.deadline_hits(), 0);
+    let late = FrameContext {
+        deadline: Instant::now(),
+        prior: None,
+    };
+    processor.process(&frame, &late);
+    assert_eq!(processor.deadline_hits(), 1);
+}

@@ -4,9 +4,10 @@
 //!
 //! A kernel offers one tile of database rows to one group of [`GROUP`] packed queries and
 //! keeps each query's two best rows ([`Top2`]). Queries sit in the vector lanes and each
-//! database value is broadcast, so database rows stay row-major: a tile is a plain
-//! conversion of the map's rows (f16 → f32, i8 → i16), never a transpose, and the top-2
-//! test is one vector compare per row against the lanes' second-best score.
+//! database value is broadcast against them, so the top-2 test is one vector compare per
+//! row against the lanes' second-best score, and a tile only regroups rows by 8 ([`BLOCK`])
+//! as it converts them (f16 → f32, i8 → i16 or pairs or quads), so one dimension of 8 rows
+//! is one small array.
 
 use half::f16;
 

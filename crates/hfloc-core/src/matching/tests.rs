@@ -112,6 +112,47 @@ fn search_finds_the_same_two_neighbours_as_a_naive_reference() {
 }
 
 #[test]
+fn integer_search_is_exact_for_dimensions_that_do_not_fill_the_packing_units() {
+    let mut rng = TestRng::new(8);
+    // Not multiples of 2 (x86 pairs), 4 (sdot quads) or 16 (the padding).
+    for &(queries, rows, dim) in &[(3, 40, 3), (33, 70, 37), (5, 19, 130)] {
+        let query = random_unit_rows(&mut rng, queries, dim);
+        let (db, scale) = to_i8(&random_unit_rows(&mut rng, rows, dim));
+        let mut engine = NearestTwo::new(queries, dim, 16).unwrap();
+        let segment = Segment {
+            descriptors: DbDescriptors::I8 { data: &db, scale },
+            rows,
+        };
+        engine.search(&query, queries, &[segment]);
+        for (q, values) in query.chunks_exact(dim).enumerate() {
+            // The engine's quantisation, then exact integer dot products.
+            let level = values.iter().fold(0.0f32, |m, v| m.max(v.abs())) / 127.0;
+            let levels: Vec<i32> = values.iter().map(|v| (v / level).round() as i32).collect();
+            let mut scores: Vec<(i32, u32)> = db
+                .chunks_exact(dim)
+                .zip(0u32..)
+                .map(|(row, r)| {
+                    (
+                        row.iter()
+                            .zip(&levels)
+                            .map(|(&d, &l)| i32::from(d) * l)
+                            .sum(),
+                        r,
+                    )
+                })
+                .collect();
+            scores.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+            let found = engine.neighbours(q);
+            assert_eq!(
+                (found.best_row, found.second_row),
+                (scores[0].1, scores[1].1)
+            );
+            assert_eq!(found.best, scores[0].0 as f32 * (level * scale));
+        }
+    }
+}
+
+#[test]
 fn landmark_aware_matches_agree_with_a_naive_reference_on_random_data() {
     let mut rng = TestRng::new(11);
     let (queries, rows, dim) = (300, 700, 64);

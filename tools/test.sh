@@ -10,6 +10,12 @@ if cargo fmt --version >/dev/null 2>&1; then
 else
   echo "[test] rustfmt not installed: format check skipped" >&2
 fi
+# The workspace lints (no unwrap, no stray prints) hold in every crate and test.
+if cargo clippy --version >/dev/null 2>&1; then
+  cargo clippy --workspace --all-targets --locked -- -D warnings
+else
+  echo "[test] clippy not installed: lint check skipped" >&2
+fi
 export HFLOC_PYTHON="$root/.venv/bin/python"
 # The model tools' own tests (export, quantisation, distillation maths): about 30 s.
 (cd tools/model && "$HFLOC_PYTHON" -W ignore -m unittest discover -s . -p 'test_*.py')

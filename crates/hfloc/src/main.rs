@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
-use hfloc_camera::CameraIntrinsics;
+use hfloc_board::CameraIntrinsics;
 use hfloc_core::camera::Camera;
 use hfloc_map::atomic::write_atomically;
 use hfloc_map::{Map, colmap};

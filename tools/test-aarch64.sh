@@ -28,5 +28,7 @@ export HFLOC_TEST_RUNNER="$runner"
 export HFLOC_PYTHON="$root/.venv/bin/python"
 # The zero-allocation localizer test (22 tract runs) takes over 9 minutes under emulation; it
 # runs natively in tools/test.sh, and everything else, parity with onnxruntime included, here.
-cargo test --workspace --exclude hfmap --exclude hfloc-benches --target "$target" --locked -- \
+# hfloc-e2e drives the host's binaries end to end (tools/test.sh runs it).
+cargo test --workspace --exclude hfmap --exclude hfloc-benches --exclude hfloc-e2e \
+  --target "$target" --locked -- \
   --skip localize_after_warm_up_makes_no_system_allocations

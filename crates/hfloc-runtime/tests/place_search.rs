@@ -78,8 +78,18 @@ fn map_data(
         params: BuildParams {
             model_name: "place-search".into(),
             model_xxh3: 0,
+            global_model_xxh3: 0,
             input_width: layout.width as u32,
             input_height: layout.height as u32,
+            global_input_width: layout.width as u32,
+            global_input_height: layout.height as u32,
+            detector: hfloc_map::map::DetectorParams {
+                nms_radius: 4,
+                max_keypoints: 2000,
+                threshold: 0.005,
+                border: 4,
+                subpixel: false,
+            },
             local_desc_dim: dim as u32,
             global_desc_dim: global_dim as u32,
             reduced_global_dim: K as u32,

@@ -323,15 +323,13 @@ impl Model {
             clear_upper_vector_state();
         }
         let model = self.state.model();
-        let mut profile: Vec<NodeProfile> = nodes.into_iter().flatten().collect();
-        for entry in &mut profile {
-            let Some(node) = model.nodes().iter().find(|n| n.name == entry.name) else {
-                continue;
-            };
-            let Ok(inputs) = model.node_input_facts(node.id) else {
-                continue;
-            };
-            if let Ok(costs) = node.op.cost(&inputs) {
+        let mut profile = Vec::with_capacity(nodes.len());
+        for (id, entry) in nodes.into_iter().enumerate() {
+            let Some(mut entry) = entry else { continue };
+            let costs = model
+                .node_input_facts(id)
+                .and_then(|inputs| model.node(id).op.cost(&inputs));
+            if let Ok(costs) = costs {
                 entry.macs = costs
                     .iter()
                     .filter(|(c, _)| matches!(c, tract_onnx::tract_core::ops::Cost::FMA(_)))
@@ -339,6 +337,7 @@ impl Model {
                     .map(|n| n as u64)
                     .sum();
             }
+            profile.push(entry);
         }
         Ok(profile)
     }

@@ -1,51 +1,64 @@
 //! A frame arena for inference: a global allocator that keeps tract's per-run tensors off
-//! the system allocator in steady state.
+//! the system allocator in steady state, in memory that stays bounded by what one frame
+//! needs at once.
 //!
 //! tract allocates every intermediate tensor on each run. A binary that installs
 //! [`FrameArena`] as its `#[global_allocator]` and calls [`reserve`] at start-up gets those
 //! allocations served from one region reserved once: while a thread is inside [`scope`]
-//! (every [`crate::Model::run`] is), allocations bump a pointer in the region and frees are
-//! bookkeeping. Everything else goes to the system allocator unchanged.
+//! (every [`crate::Model::run`] is), allocations come from a TLSF pool over the region
+//! (`rlsf`: constant-time allocate and free, blocks coalesced as they are freed, in any
+//! order). Everything else goes to the system allocator unchanged.
 //!
-//! The region is split into [`SLOTS`] slots used in turn, one per scope: tract keeps a few
-//! objects of one run alive until the next run replaces them, so the slot of the run before
-//! last is free again by the time it comes round. A slot is only rewound when its live-block
-//! count is zero and no thread is inside a scope, so a block that outlives its frame longer
-//! (a cache tract fills lazily) is never overwritten: it keeps its slot from rewinding, the
-//! slots fill up, and the overflow goes to the system allocator where [`thread_stats`] counts
-//! it. Run a warm-up frame before measuring so one-time caches are made then.
+//! Why TLSF and not a bump pointer: tract frees tensors in whatever order the plan last uses
+//! them, so a bump region only reclaims what dies last-in first-out and grows to the sum of
+//! a frame's allocations (about 170 MiB at 640x480) instead of its peak of live bytes (about
+//! 40 MiB). The region is reserved untouched; the pages the pool hands out become resident
+//! once and stay, so after the first frames no run page-faults or calls the system.
 //!
-//! Any number of threads may be inside scopes at once; they share the current slot (the bump
-//! pointer moves under compare-and-swap). Entering is one atomic step on a word holding the
-//! number of threads in scope and a "rewinding" bit: the thread that finds it at zero sets the
-//! bit, rewinds, and clears it, and a thread arriving meanwhile waits those few instructions
-//! before it counts itself in, so no thread ever allocates in a slot being rewound. Only the
-//! thread that called [`scope`] is in it: threads it hands work to (tract's matmul workers
-//! with `threads > 1`) allocate from the system allocator, and may free region blocks, which
-//! is bookkeeping from any thread.
+//! Blocks may be freed from any thread (tract's matmul workers with `threads > 1` allocate
+//! from the system allocator but may free region blocks); the pool sits behind a mutex that
+//! only the arena's own bookkeeping holds, never across a call out.
 //!
-//! Without [`reserve`] (or when `FrameArena` is not the global allocator) scopes cost two
-//! atomic operations and change nothing.
+//! Without [`reserve`] (or when `FrameArena` is not the global allocator) scopes change
+//! nothing.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::ptr;
-use std::sync::atomic::{AtomicPtr, AtomicUsize, Ordering};
+use std::ptr::{self, NonNull};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Mutex, MutexGuard, PoisonError};
 
-/// Slots the region is split into.
-pub const SLOTS: usize = 3;
+use rlsf::Tlsf;
 
-static BASE: AtomicPtr<u8> = AtomicPtr::new(ptr::null_mut());
-/// Bytes per slot.
-static SLOT_SIZE: AtomicUsize = AtomicUsize::new(0);
-static CURRENT: AtomicUsize = AtomicUsize::new(0);
-static OFFSET: [AtomicUsize; SLOTS] = [const { AtomicUsize::new(0) }; SLOTS];
-static LIVE: [AtomicUsize; SLOTS] = [const { AtomicUsize::new(0) }; SLOTS];
-/// Threads inside a scope, plus [`REWINDING`] while the first of them moves to a free slot.
-static ACTIVE_SCOPES: AtomicUsize = AtomicUsize::new(0);
-/// Set in [`ACTIVE_SCOPES`] while a slot is being rewound; nobody else enters meanwhile.
-const REWINDING: usize = 1 << (usize::BITS - 1);
-static HIGH_WATER: AtomicUsize = AtomicUsize::new(0);
+/// First-level classes: blocks up to `GRANULARITY << 30` bytes (32 GiB on 64-bit), so one
+/// free block covers any region a board can reserve.
+const FIRST_LEVELS: usize = 30;
+/// Second-level classes per first level: 16 keeps the worst-case rounding waste near 6 %.
+const SECOND_LEVELS: usize = 16;
+
+type Pool = Tlsf<'static, u32, u16, FIRST_LEVELS, SECOND_LEVELS>;
+
+/// The pool and its statistics, guarded together.
+struct Region {
+    pool: Pool,
+    /// Bytes currently allocated from the pool (requested sizes).
+    live: usize,
+    /// Most bytes ever live at once.
+    peak_live: usize,
+    /// Highest end of a block ever handed out, from the region's start: the span of pages
+    /// the pool has touched.
+    touched: usize,
+}
+
+static REGION: Mutex<Region> = Mutex::new(Region {
+    pool: Tlsf::new(),
+    live: 0,
+    peak_live: 0,
+    touched: 0,
+});
+/// The region's address range, readable without the lock (a free asks "is this mine?").
+static BASE: AtomicUsize = AtomicUsize::new(0);
+static LEN: AtomicUsize = AtomicUsize::new(0);
 
 thread_local! {
     static SCOPE_DEPTH: Cell<u32> = const { Cell::new(0) };
@@ -74,6 +87,19 @@ impl ThreadStats {
     };
 }
 
+/// What the region holds, process-wide.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RegionStats {
+    /// Bytes reserved.
+    pub reserved: usize,
+    /// Bytes allocated from the region now.
+    pub live: usize,
+    /// Most bytes ever allocated from the region at once.
+    pub peak_live: usize,
+    /// Span of the region ever handed out: an upper bound on its resident pages.
+    pub touched: usize,
+}
+
 fn bump_stats(f: impl FnOnce(&mut ThreadStats)) {
     let _ = STATS.try_with(|cell| {
         let mut s = cell.get();
@@ -87,9 +113,21 @@ pub fn thread_stats() -> ThreadStats {
     STATS.try_with(Cell::get).unwrap_or_default()
 }
 
-/// Bytes of one slot in use at its fullest so far (`reserve` wants `SLOTS` times this).
-pub fn high_water_bytes() -> usize {
-    HIGH_WATER.load(Ordering::Relaxed)
+/// The region's statistics.
+pub fn region_stats() -> RegionStats {
+    let region = lock();
+    RegionStats {
+        reserved: LEN.load(Ordering::Acquire),
+        live: region.live,
+        peak_live: region.peak_live,
+        touched: region.touched,
+    }
+}
+
+/// The pool; a panic cannot leave it half-updated (nothing in it panics), so a poisoned
+/// lock is taken as is.
+fn lock() -> MutexGuard<'static, Region> {
+    REGION.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
 fn in_scope() -> bool {
@@ -98,136 +136,98 @@ fn in_scope() -> bool {
 
 /// Reserves the region (once; later calls keep the first region). Returns false when the
 /// system allocator refused the reservation.
+///
+/// Its pages stay untouched until the pool hands them out, so a generous reservation costs
+/// address space, not memory. Reserving also turns off tract's kept packs
+/// (`TRACT_KEPT_PACK_BYTES`, 64 MiB by default), which hold each matrix product's packed
+/// input between runs to spare the next run an allocation: the pool makes that allocation
+/// cheap and already resident, so they would only hold memory. An explicit
+/// `TRACT_KEPT_PACK_BYTES` in the environment still wins.
 pub fn reserve(bytes: usize) -> bool {
-    if !BASE.load(Ordering::Acquire).is_null() {
+    let mut region = lock();
+    if BASE.load(Ordering::Acquire) != 0 {
         return true;
     }
     let Ok(layout) = Layout::from_size_align(bytes.max(4096), 4096) else {
         return false;
     };
     // SAFETY: the layout has a non-zero size.
-    let base = unsafe { System.alloc(layout) };
-    if base.is_null() {
+    let Some(base) = NonNull::new(unsafe { System.alloc(layout) }) else {
         return false;
+    };
+    // SAFETY: the block was just allocated for the process's lifetime (never freed) and is
+    // owned by the pool from here on.
+    unsafe {
+        region
+            .pool
+            .insert_free_block_ptr(NonNull::slice_from_raw_parts(base, layout.size()));
     }
-    SLOT_SIZE.store(layout.size() / SLOTS, Ordering::Release);
-    if BASE
-        .compare_exchange(ptr::null_mut(), base, Ordering::AcqRel, Ordering::Acquire)
-        .is_err()
-    {
-        // SAFETY: `base` came from `System.alloc(layout)` just above and was never shared.
-        unsafe { System.dealloc(base, layout) };
-    }
+    LEN.store(layout.size(), Ordering::Release);
+    BASE.store(base.as_ptr() as usize, Ordering::Release);
+    drop(region);
+    let _ = tract_onnx::tract_core::knobs::set_config_global("TRACT_KEPT_PACK_BYTES", "0");
     true
+}
+
+/// Hands the system allocator's free memory back to the kernel: model loading and tract's
+/// graph optimisation free far more than they keep (about 15 MiB at 640x480), and glibc
+/// keeps what it freed resident. Call once after start-up; a no-op off glibc.
+pub fn trim_system_heap() {
+    #[cfg(target_env = "gnu")]
+    // SAFETY: `malloc_trim` only walks glibc's own free lists.
+    unsafe {
+        libc::malloc_trim(0);
+    }
 }
 
 /// Runs `f` with this thread's allocations served from the region.
 pub fn scope<R>(f: impl FnOnce() -> R) -> R {
-    let outermost = SCOPE_DEPTH.try_with(|d| d.get() == 0).unwrap_or(false);
-    if outermost {
-        enter();
-    }
     let _ = SCOPE_DEPTH.try_with(|d| d.set(d.get() + 1));
-    struct Exit(bool);
+    struct Exit;
     impl Drop for Exit {
         fn drop(&mut self) {
             let _ = SCOPE_DEPTH.try_with(|d| d.set(d.get().saturating_sub(1)));
-            if self.0 {
-                ACTIVE_SCOPES.fetch_sub(1, Ordering::AcqRel);
-            }
         }
     }
-    let _exit = Exit(outermost);
+    let _exit = Exit;
     f()
 }
 
-/// Counts this thread into the scopes in one atomic step; the first one in (count zero)
-/// rewinds a free slot first, and whoever arrives during the rewind waits for it.
-fn enter() {
-    let mut state = ACTIVE_SCOPES.load(Ordering::Acquire);
-    let mut waited = 0u32;
-    loop {
-        if state & REWINDING != 0 {
-            // A rewind is a handful of atomic operations; yield only if its thread was
-            // preempted in the middle.
-            waited += 1;
-            if waited.is_multiple_of(64) {
-                std::thread::yield_now();
-            } else {
-                std::hint::spin_loop();
-            }
-            state = ACTIVE_SCOPES.load(Ordering::Acquire);
-            continue;
-        }
-        let next = if state == 0 { REWINDING | 1 } else { state + 1 };
-        match ACTIVE_SCOPES.compare_exchange_weak(state, next, Ordering::AcqRel, Ordering::Acquire)
-        {
-            Ok(_) => break,
-            Err(actual) => state = actual,
-        }
-    }
-    if state == 0 {
-        rewind();
-        ACTIVE_SCOPES.fetch_and(!REWINDING, Ordering::AcqRel);
-    }
+/// Whether `p` lies in the region.
+fn in_region(p: *mut u8) -> bool {
+    let base = BASE.load(Ordering::Acquire);
+    base != 0 && (p as usize).wrapping_sub(base) < LEN.load(Ordering::Acquire)
 }
 
-/// Moves to the next slot with no live block and rewinds it; if none is free, keeps filling
-/// the current one. Only called with [`REWINDING`] set and no other thread in a scope.
-fn rewind() {
-    let current = CURRENT.load(Ordering::Acquire);
-    if let Some(next) = (1..=SLOTS)
-        .map(|k| (current + k) % SLOTS)
-        .find(|&k| LIVE[k].load(Ordering::Acquire) == 0)
-    {
-        OFFSET[next].store(0, Ordering::Release);
-        CURRENT.store(next, Ordering::Release);
-    }
-}
-
-/// The slot holding `p`, if `p` is in the region.
-fn slot_of(p: *mut u8) -> Option<usize> {
-    let base = BASE.load(Ordering::Acquire) as usize;
-    let size = SLOT_SIZE.load(Ordering::Acquire);
-    let offset = (p as usize).checked_sub(base)?;
-    (base != 0 && size != 0 && offset < size * SLOTS).then(|| offset / size)
-}
-
-/// Bump-allocates `layout` in the current slot, or returns null when it does not fit.
-fn bump(layout: Layout) -> *mut u8 {
-    let base = BASE.load(Ordering::Acquire) as usize;
-    let size = SLOT_SIZE.load(Ordering::Acquire);
-    if base == 0 {
+/// A block of `layout` from the pool, or null when it does not fit.
+fn pool_alloc(layout: Layout) -> *mut u8 {
+    if BASE.load(Ordering::Acquire) == 0 {
         return ptr::null_mut();
     }
-    let slot = CURRENT.load(Ordering::Acquire);
-    let slot_base = base + slot * size;
-    let mut current = OFFSET[slot].load(Ordering::Acquire);
-    loop {
-        let start = (slot_base + current).next_multiple_of(layout.align()) - slot_base;
-        let Some(end) = start.checked_add(layout.size()).filter(|e| *e <= size) else {
-            return ptr::null_mut();
-        };
-        match OFFSET[slot].compare_exchange_weak(current, end, Ordering::AcqRel, Ordering::Acquire)
-        {
-            Ok(_) => {
-                LIVE[slot].fetch_add(1, Ordering::AcqRel);
-                HIGH_WATER.fetch_max(end, Ordering::Relaxed);
-                return (slot_base + start) as *mut u8;
-            }
-            Err(actual) => current = actual,
-        }
-    }
+    let mut region = lock();
+    let Some(p) = region.pool.allocate(layout) else {
+        return ptr::null_mut();
+    };
+    region.live += layout.size();
+    region.peak_live = region.peak_live.max(region.live);
+    let end = p.as_ptr() as usize + layout.size() - BASE.load(Ordering::Acquire);
+    region.touched = region.touched.max(end);
+    p.as_ptr()
 }
 
-/// Frees a region block: bookkeeping, plus rewinding the bump pointer when it was the last
-/// block of its slot (tensors often die in the reverse order of their birth).
-fn release(p: *mut u8, slot: usize, size: usize) {
-    let slot_base =
-        BASE.load(Ordering::Acquire) as usize + slot * SLOT_SIZE.load(Ordering::Acquire);
-    let start = p as usize - slot_base;
-    let _ = OFFSET[slot].compare_exchange(start + size, start, Ordering::AcqRel, Ordering::Acquire);
-    LIVE[slot].fetch_sub(1, Ordering::AcqRel);
+/// Returns a region block to the pool.
+///
+/// # Safety
+/// `p` came from [`pool_alloc`] with `layout` and is not used afterwards.
+unsafe fn pool_free(p: *mut u8, layout: Layout) {
+    let mut region = lock();
+    region.live -= layout.size();
+    // SAFETY: per this function's contract, `p` is a live pool block of this alignment.
+    unsafe {
+        region
+            .pool
+            .deallocate(NonNull::new_unchecked(p), layout.align())
+    };
 }
 
 /// The global allocator handle; all its state is in this module's statics.
@@ -248,13 +248,13 @@ fn count_system() {
     });
 }
 
-// SAFETY: blocks come either from `System` (and go back to it) or from the reserved region,
-// whose slots are only rewound when no block in them is live; region blocks are aligned as requested
-// and never overlap because the bump pointer only moves forward under CAS while blocks live.
+// SAFETY: blocks come either from `System` (and go back to it) or from the region's pool
+// (and go back to it: `in_region` tells them apart by address); the pool hands out
+// non-overlapping blocks of the requested alignment and is only touched under its lock.
 unsafe impl GlobalAlloc for FrameArena {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         if in_scope() {
-            let p = bump(layout);
+            let p = pool_alloc(layout);
             if !p.is_null() {
                 bump_stats(|s| s.arena_allocations += 1);
                 return p;
@@ -267,8 +267,9 @@ unsafe impl GlobalAlloc for FrameArena {
     }
 
     unsafe fn dealloc(&self, p: *mut u8, layout: Layout) {
-        if let Some(slot) = slot_of(p) {
-            release(p, slot, layout.size());
+        if in_region(p) {
+            // SAFETY: a region block is a pool block allocated with `layout`.
+            unsafe { pool_free(p, layout) };
             return;
         }
         count_system();
@@ -277,15 +278,16 @@ unsafe impl GlobalAlloc for FrameArena {
     }
 
     unsafe fn realloc(&self, p: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if let Some(slot) = slot_of(p) {
+        if in_region(p) {
             // SAFETY: `new_size` with the old alignment is a valid layout per the contract.
             let new_layout = unsafe { Layout::from_size_align_unchecked(new_size, layout.align()) };
-            // SAFETY: forwarded contract; the old block stays valid until released below.
+            // SAFETY: forwarded contract; the old block stays valid until freed below.
             let q = unsafe { self.alloc(new_layout) };
             if !q.is_null() {
                 // SAFETY: both blocks are valid for the copied length and do not overlap.
                 unsafe { ptr::copy_nonoverlapping(p, q, layout.size().min(new_size)) };
-                release(p, slot, layout.size());
+                // SAFETY: `p` is a pool block of `layout`, no longer used.
+                unsafe { pool_free(p, layout) };
             }
             return q;
         }
@@ -299,65 +301,88 @@ unsafe impl GlobalAlloc for FrameArena {
 mod tests {
     use super::*;
 
-    const BLOCK: usize = 64;
+    /// The region every test shares (it is reserved once per process).
+    const REGION_BYTES: usize = 64 << 20;
 
-    /// One region block, from inside a scope.
-    fn block() -> Option<(*mut u8, usize)> {
-        // SAFETY: non-zero size, power-of-two alignment.
-        let layout = unsafe { Layout::from_size_align_unchecked(BLOCK, 8) };
-        let p = bump(layout);
-        slot_of(p).map(|slot| (p, slot))
+    fn layout(size: usize) -> Layout {
+        Layout::from_size_align(size, 64).unwrap()
     }
 
-    /// Fills a block with `tag`, gives the other threads a moment, and reports whether the
-    /// block still holds only `tag` (it would not if another thread had the same bytes).
-    fn still_mine(p: *mut u8, tag: u8) -> bool {
-        // SAFETY: `p` is a live region block of BLOCK bytes owned by this thread.
-        let bytes = unsafe { std::slice::from_raw_parts_mut(p, BLOCK) };
-        bytes.fill(tag);
-        for _ in 0..16 {
-            std::hint::spin_loop();
-        }
-        bytes.iter().all(|&b| b == tag)
-    }
-
-    /// Threads enter and leave scopes as fast as they can while the two other slots are held,
-    /// so every entry that finds no thread in a scope rewinds the very slot the others
-    /// allocate in. Before entering was one atomic step, a thread arriving during that rewind
-    /// counted itself in and allocated at once, and the rewinder then reset the bump pointer
-    /// under its block and handed the same bytes out again.
+    /// A frame's worth of blocks freed in an order that is neither the allocation order nor
+    /// its reverse, as tract's plan frees tensors. A bump region reclaims none of them until
+    /// the last goes and spans the sum of the frame; the pool reuses them frame after frame,
+    /// so what it has touched stays near one frame's peak of live bytes.
     #[test]
-    fn threads_allocating_while_one_rewinds_never_share_a_block() {
-        assert!(reserve(3 * 64 * BLOCK));
-        // Hold a block in two slots: each scope moves to a free slot, so the third slot is the
-        // only one left to rewind.
-        let held: Vec<(*mut u8, usize)> = (0..2).filter_map(|_| scope(block)).collect();
-        assert_eq!(held.len(), 2, "the region did not serve the held blocks");
-        assert_ne!(held[0].1, held[1].1);
+    fn frames_freed_out_of_order_reuse_the_same_memory() {
+        assert!(reserve(REGION_BYTES));
+        let sizes: Vec<usize> = (0..40).map(|i| (1 + (i * 7) % 13) << 14).collect();
+        let frame_total: usize = sizes.iter().sum();
+        let before = region_stats();
+        let mut peak_in_frame = 0;
+        for _ in 0..50 {
+            let mut live: Vec<Option<(*mut u8, Layout)>> = Vec::new();
+            let mut live_bytes = 0;
+            for (i, &size) in sizes.iter().enumerate() {
+                let p = pool_alloc(layout(size));
+                assert!(!p.is_null(), "the region ran out");
+                live.push(Some((p, layout(size))));
+                live_bytes += size;
+                peak_in_frame = peak_in_frame.max(live_bytes);
+                // Each tensor dies two allocations after its birth, the odd ones later.
+                if i >= 2
+                    && i % 2 == 0
+                    && let Some((q, l)) = live[i - 2].take()
+                {
+                    // SAFETY: a live pool block of layout `l`.
+                    unsafe { pool_free(q, l) };
+                    live_bytes -= l.size();
+                }
+            }
+            for (q, l) in live.into_iter().flatten() {
+                // SAFETY: a live pool block of layout `l`.
+                unsafe { pool_free(q, l) };
+            }
+        }
+        // The first frame may touch fresh memory; the other 49 replay it in place. (Other
+        // tests share the region, holding at most a few MiB meanwhile.)
+        let grown = region_stats().touched.saturating_sub(before.touched);
+        assert!(
+            grown <= frame_total + (4 << 20),
+            "50 frames of {frame_total} bytes (peak {peak_in_frame} live) touched {grown} more bytes"
+        );
+    }
 
+    /// Threads allocate, fill, check and free blocks as fast as they can: no block is ever
+    /// handed to two of them at once, and every byte goes back to the pool.
+    #[test]
+    fn threads_allocating_at_once_never_share_a_block() {
+        assert!(reserve(REGION_BYTES));
+        const BLOCK: usize = 256;
         let shared = std::sync::atomic::AtomicU64::new(0);
         let served = std::sync::atomic::AtomicU64::new(0);
         std::thread::scope(|threads| {
             for tag in [0x11_u8, 0x22, 0x33, 0x44] {
                 let (shared, served) = (&shared, &served);
                 threads.spawn(move || {
-                    for _ in 0..2_000_000 {
-                        scope(|| {
-                            if let Some((p, slot)) = block() {
-                                served.fetch_add(1, Ordering::Relaxed);
-                                if !still_mine(p, tag) {
-                                    shared.fetch_add(1, Ordering::Relaxed);
-                                }
-                                release(p, slot, BLOCK);
-                            }
-                        });
+                    for _ in 0..200_000 {
+                        let p = pool_alloc(layout(BLOCK));
+                        if p.is_null() {
+                            continue;
+                        }
+                        served.fetch_add(1, Ordering::Relaxed);
+                        // SAFETY: a live pool block of BLOCK bytes owned by this thread.
+                        let bytes = unsafe { std::slice::from_raw_parts_mut(p, BLOCK) };
+                        bytes.fill(tag);
+                        std::hint::spin_loop();
+                        if bytes.iter().any(|&b| b != tag) {
+                            shared.fetch_add(1, Ordering::Relaxed);
+                        }
+                        // SAFETY: the block is live and of this layout.
+                        unsafe { pool_free(p, layout(BLOCK)) };
                     }
                 });
             }
         });
-        for (p, slot) in held {
-            release(p, slot, BLOCK);
-        }
         assert!(
             served.load(Ordering::Relaxed) > 0,
             "the region served nothing"
@@ -367,5 +392,18 @@ mod tests {
             0,
             "blocks handed to two threads at once"
         );
+    }
+
+    /// A block the pool cannot fit is refused (the allocator then falls back to the system),
+    /// and the pool is whole again once everything is freed.
+    #[test]
+    fn a_block_larger_than_the_region_is_refused() {
+        assert!(reserve(REGION_BYTES));
+        assert!(pool_alloc(layout(REGION_BYTES + 1)).is_null());
+        let p = pool_alloc(layout(1 << 20));
+        assert!(!p.is_null() && in_region(p));
+        // SAFETY: a live pool block of this layout.
+        unsafe { pool_free(p, layout(1 << 20)) };
+        assert!(!in_region(ptr::null_mut()));
     }
 }

@@ -182,11 +182,11 @@ fn localize_after_warm_up_makes_no_system_allocations() {
     }
     let after = arena::thread_stats();
     eprintln!(
-        "20 frames: {} system allocator calls, {} arena allocations, {} overflows, region high water {} MiB",
+        "20 frames: {} system allocator calls, {} arena allocations, {} overflows, region touched {} MiB",
         after.system_calls - before.system_calls,
         after.arena_allocations - before.arena_allocations,
         after.overflows - before.overflows,
-        arena::high_water_bytes() >> 20
+        arena::region_stats().touched >> 20
     );
     assert_eq!(
         after.system_calls, before.system_calls,

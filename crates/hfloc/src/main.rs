@@ -59,12 +59,45 @@ struct RunArgs {
     /// Stop after this many frames.
     #[arg(long)]
     frames: Option<u64>,
-    /// Frame arena reserved for inference, in MiB (keeps tract off the system allocator).
-    #[arg(long, default_value_t = 512)]
-    arena_mib: usize,
+    #[command(flatten)]
+    arena: ArenaArgs,
     /// Run even if the model files are not the ones the map was built with.
     #[arg(long)]
     allow_model_mismatch: bool,
+}
+
+/// The frame arena every inferring command reserves, so `localize` and `features` measure
+/// the memory and allocation behaviour `run` has on the device.
+#[derive(Debug, Args)]
+struct ArenaArgs {
+    /// Frame arena reserved for inference, in MiB: address space only, its pages become
+    /// resident as a frame first needs them (about 40 MiB at 640x480).
+    #[arg(long, default_value_t = 512)]
+    arena_mib: usize,
+}
+
+impl ArenaArgs {
+    fn reserve(&self) -> Result<()> {
+        if !hfloc_net::arena::reserve(self.arena_mib << 20) {
+            bail!(
+                "cannot reserve a {} MiB frame arena (--arena-mib)",
+                self.arena_mib
+            );
+        }
+        Ok(())
+    }
+}
+
+/// One line on what the frame arena held, for sizing `--arena-mib` on a board.
+fn log_arena() {
+    let stats = hfloc_net::arena::region_stats();
+    let mib = |bytes: usize| bytes as f64 / f64::from(1u32 << 20);
+    log::info!(
+        "frame arena: peak {:.1} MiB live, {:.1} MiB touched of {:.0} MiB reserved",
+        mib(stats.peak_live),
+        mib(stats.touched),
+        mib(stats.reserved)
+    );
 }
 
 #[derive(Debug, Args)]
@@ -88,6 +121,8 @@ struct FeaturesArgs {
     /// and print the per-operator profile (fastest run of each node).
     #[arg(long)]
     profile_ops: Option<usize>,
+    #[command(flatten)]
+    arena: ArenaArgs,
 }
 
 #[derive(Debug, Args)]
@@ -130,6 +165,8 @@ struct LocalizeArgs {
     /// Inliers needed to accept a pose.
     #[arg(long, default_value_t = 12)]
     min_inliers: usize,
+    #[command(flatten)]
+    arena: ArenaArgs,
 }
 
 /// `hfloc localize`'s exit status when some images could not be read or processed (1 is
@@ -149,7 +186,7 @@ fn main() -> ExitCode {
     })
 }
 
-/// The frame arena: inference scopes allocate from a region reserved in `hfloc run`.
+/// The frame arena: inference scopes allocate from the region `ArenaArgs::reserve` reserves.
 #[global_allocator]
 static ALLOCATOR: hfloc_net::arena::FrameArena = hfloc_net::arena::FrameArena::new();
 
@@ -168,9 +205,7 @@ fn run(args: &RunArgs) -> Result<()> {
     };
     let mut plan = hfloc_board::RunPlan::prepare(config, overrides)?;
     plan.pin_cores()?;
-    if !hfloc_net::arena::reserve(args.arena_mib << 20) {
-        bail!("cannot reserve a {} MiB frame arena", args.arena_mib);
-    }
+    args.arena.reserve()?;
 
     let map_path = plan.config.map.path.clone();
     let map_file =
@@ -208,6 +243,7 @@ fn run(args: &RunArgs) -> Result<()> {
     };
     let localizer = Localizer::new(map, extractor, localizer_config)
         .with_context(|| format!("map {}", map_path.display()))?;
+    hfloc_net::arena::trim_system_heap();
 
     let camera = camera_for(
         &plan.intrinsics,
@@ -246,6 +282,7 @@ fn run(args: &RunArgs) -> Result<()> {
         report.processing_with_prior.p50_us,
         report.processing_without_prior.p50_us
     );
+    log_arena();
     Ok(())
 }
 
@@ -284,6 +321,7 @@ fn camera_for(intrinsics: &CameraIntrinsics, width: usize, height: usize) -> Res
 }
 
 fn localize(args: &LocalizeArgs) -> Result<ExitCode> {
+    args.arena.reserve()?;
     let map_file =
         Map::open(&args.map).with_context(|| format!("opening map {}", args.map.display()))?;
     let map = map_file.view();
@@ -309,6 +347,7 @@ fn localize(args: &LocalizeArgs) -> Result<ExitCode> {
     };
     let mut localizer = Localizer::new(map, extractor, config)
         .with_context(|| format!("map {}", args.map.display()))?;
+    hfloc_net::arena::trim_system_heap();
     let intrinsics = CameraIntrinsics::from_cameras_file(&args.camera, args.camera_id)
         .map_err(anyhow::Error::msg)
         .context("query camera (--camera, --camera-id)")?;
@@ -361,6 +400,7 @@ fn localize(args: &LocalizeArgs) -> Result<ExitCode> {
     write_atomically(&args.out, lines.as_bytes())
         .with_context(|| format!("writing the poses to {}", args.out.display()))?;
     eprint!("{}", timing_table(&timings));
+    log_arena();
     eprintln!(
         "{localized} of {} images localized, {} failed (unreadable or unusable); poses in {}",
         names.len(),
@@ -394,6 +434,7 @@ fn timing_table(timings: &[StageTimings]) -> String {
 
 #[allow(clippy::print_stdout)] // the report is the command's output
 fn features(args: &FeaturesArgs) -> Result<()> {
+    args.arena.reserve()?;
     let mut extractor = args
         .model
         .settings(&args.sizes, &args.detector)?

@@ -9,20 +9,23 @@ with refinement. Writes `results.csv` with the columns of `hfmap eval` (method `
 features = query SIFT, local = 2D-3D matching, pnp = pose estimation; there is no retrieval or
 covisibility stage (global and covis are 0).
 
-`--conditions night` degrades queries with the parameters `hfmap eval` uses by default
-(gamma 2.5, Gaussian blur sigma 1 px, Gaussian noise sigma 4/255), with numpy's seeded noise:
-the same degradation, not the same noise realisation as the Rust code.
+`--conditions night,dark` degrade the queries with `hfmap degrade` (the default parameters of
+`hfmap eval`), so SIFT sees the very same pixels as hfloc: one implementation of each condition,
+its noise seeded by the query's name, JPEG included.
 
-Usage: colmap_sift.py --dataset <scene or parent> [...] [--conditions day,night] --out results.csv
-Requires: pycolmap==3.11.1 (numpy 1.x compatible), numpy, Pillow.
+Usage: colmap_sift.py --dataset <scene or parent> [...] [--conditions day,night,dark]
+                      [--hfmap target/debug/hfmap] --out results.csv
+Requires: pycolmap==3.11.1 (numpy 1.x compatible), numpy, Pillow; the hfmap binary for night
+and dark.
 """
 
 import argparse
+import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -87,16 +90,18 @@ def errors(r_est, t_est, r_gt, t_gt):
     return float(np.linalg.norm(c_est - c_gt)), float(np.degrees(np.arccos(cos)))
 
 
-def degrade_night(gray, name, gamma=2.5, blur=1.0, noise=4.0, seed=0x006E_6967_6874):
-    v = (gray.astype(np.float64) / 255.0) ** gamma
-    r = int(np.ceil(3 * blur))
-    k = np.exp(-np.arange(-r, r + 1) ** 2 / (2 * blur * blur))
-    k /= k.sum()
-    pad = np.pad(v, r, mode="edge")
-    v = np.apply_along_axis(lambda row: np.convolve(row, k, mode="valid"), 1, pad)
-    v = np.apply_along_axis(lambda col: np.convolve(col, k, mode="valid"), 0, v)
-    rng = np.random.default_rng(seed ^ zlib.crc32(name.encode()))
-    return np.clip(np.round(v * 255.0 + noise * rng.standard_normal(v.shape)), 0, 255).astype(np.uint8)
+CONDITIONS = ("day", "night", "dark")
+
+
+def query_pixels(hfmap, image, name, condition, work):
+    """The query's 8-bit gray pixels under `condition`: as recorded by day, else exactly what
+    `hfmap eval` localizes (written losslessly by `hfmap degrade`)."""
+    if condition == "day":
+        return np.asarray(Image.open(image).convert("L"))
+    out = work / f"degraded-{condition}.png"
+    subprocess.run([hfmap, "degrade", "--condition", condition, "--name", name, "--in", str(image),
+                    "--out", str(out)], check=True)
+    return np.asarray(Image.open(out).convert("L"))
 
 
 def unit_rows(d):
@@ -158,11 +163,15 @@ def main():
     ap.add_argument("--max-features", type=int, default=4096)
     ap.add_argument("--ransac-threshold", type=float, default=12.0)
     ap.add_argument("--min-inliers", type=int, default=12)
+    ap.add_argument("--hfmap", default=str(Path(os.environ.get("CARGO_TARGET_DIR", "target")) / "debug" / "hfmap"),
+                    help="hfmap binary that degrades the night and dark queries")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     conditions = [c for c in args.conditions.split(",") if c]
-    if any(c not in ("day", "night") for c in conditions):
-        sys.exit(f"--conditions {args.conditions!r}: only day and night are known")
+    if any(c not in CONDITIONS for c in conditions):
+        sys.exit(f"--conditions {args.conditions!r}: only {', '.join(CONDITIONS)} are known")
+    if any(c != "day" for c in conditions) and not Path(args.hfmap).is_file():
+        sys.exit(f"--hfmap {args.hfmap}: not found; night and dark need it (cargo build --workspace)")
 
     sift_options = pycolmap.SiftExtractionOptions()
     sift_options.max_num_features = args.max_features
@@ -192,9 +201,7 @@ def main():
                     cam_id, q_gt, t_gt = poses[name]
                     model, w, h, params = cams[cam_id]
                     camera = pycolmap.Camera(model=model, width=w, height=h, params=params)
-                    gray = np.asarray(Image.open(scene / "images" / name).convert("L"))
-                    if condition == "night":
-                        gray = degrade_night(gray, name)
+                    gray = query_pixels(args.hfmap, scene / "images" / name, name, condition, work)
                     t = time.perf_counter()
                     keypoints, desc = sift.extract(np.ascontiguousarray(gray))
                     features_ms = 1e3 * (time.perf_counter() - t)

@@ -37,6 +37,8 @@ enum Command {
     /// Build maps, localize the queries with the device's localizer and score them (report,
     /// results.csv, plots).
     Eval(Box<hfmap::eval::cli::EvalArgs>),
+    /// Write one query image as `hfmap eval` degrades it (night, dark), for baselines.
+    Degrade(Box<hfmap::eval::cli::DegradeArgs>),
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -132,6 +134,7 @@ fn main() -> Result<()> {
         Command::Build(args) => build(&args),
         Command::Info(args) => info(&args),
         Command::Eval(args) => hfmap::eval::cli::run(&args),
+        Command::Degrade(args) => hfmap::eval::cli::degrade(&args),
     }
 }
 

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use hfloc_core::pose::Pose;
+use hfmap::eval::dark::{DarkParams, degrade_dark};
 use hfmap::eval::figures::{ErrorCurve, cumulative_steps};
 use hfmap::eval::night::{NightParams, degrade_night};
 use hfmap::eval::results::{CSV_HEADER, QueryRecord, Timings, parse_csv, read_csv, render_csv};
@@ -207,7 +208,6 @@ fn night_degradation_is_deterministic_per_name_and_darker() {
         a,
         degrade_night(&day, w, h, "0002.jpg", &NightParams { seed: 7, ..params })
     );
-    let mean = |p: &[u8]| p.iter().map(|&v| f64::from(v)).sum::<f64>() / p.len() as f64;
     assert!(
         mean(&a) < 0.6 * mean(&day),
         "night {} vs day {}",
@@ -230,6 +230,138 @@ fn night_degradation_is_deterministic_per_name_and_darker() {
     for (&n, &d) in clean.iter().zip(&day) {
         let expected = (255.0 * (f64::from(d) / 255.0).powf(params.gamma)).round() as u8;
         assert_eq!(n, expected);
+    }
+}
+
+fn mean(p: &[u8]) -> f64 {
+    p.iter().map(|&v| f64::from(v)).sum::<f64>() / p.len() as f64
+}
+
+#[test]
+fn dark_degradation_is_deterministic_per_name_and_far_darker() {
+    let (w, h) = (64, 48);
+    let day = gradient(w, h);
+    let params = DarkParams::default();
+    let a = degrade_dark(&day, w, h, "0002.jpg", &params).unwrap();
+    assert_eq!(a.len(), day.len());
+    assert_eq!(
+        a,
+        degrade_dark(&day, w, h, "0002.jpg", &params).unwrap(),
+        "same seed and name, same pixels (JPEG included)"
+    );
+    assert_ne!(
+        a,
+        degrade_dark(&day, w, h, "0006.jpg", &params).unwrap(),
+        "the noise differs per query"
+    );
+    assert_ne!(
+        a,
+        degrade_dark(&day, w, h, "0002.jpg", &DarkParams { seed: 7, ..params }).unwrap()
+    );
+    // x0.06 in linear light is 0.06^(1/2.2) = 0.28 of the display level.
+    assert!(
+        mean(&a) < 0.4 * mean(&day),
+        "dark {} vs day {}",
+        mean(&a),
+        mean(&day)
+    );
+    let night = degrade_night(&day, w, h, "0002.jpg", &NightParams::default());
+    assert!(
+        a.iter().max() < night.iter().max(),
+        "dark clips the highlights night keeps"
+    );
+}
+
+/// Variance of the linearised pixels of a flat image at `level`, shot noise only.
+fn linear_variance(level: u8, params: &DarkParams) -> f64 {
+    let (w, h) = (128, 128);
+    let out = degrade_dark(&vec![level; w * h], w, h, "flat", params).unwrap();
+    let linear: Vec<f64> = out
+        .iter()
+        .map(|&p| (f64::from(p) / 255.0).powf(params.gamma))
+        .collect();
+    let m = linear.iter().sum::<f64>() / linear.len() as f64;
+    linear.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / linear.len() as f64
+}
+
+#[test]
+fn dark_shot_noise_variance_grows_with_the_signal() {
+    let shot_only = DarkParams {
+        read_noise_e: 0.0,
+        blur_sigma: 0.0,
+        jpeg_quality: None,
+        ..DarkParams::default()
+    };
+    // Linear 0.22 and 1.0: 79 and 360 electrons, so the variance in linear light should be
+    // about 4.6 times larger at white (Poisson: variance = mean).
+    let (dim, bright) = (
+        linear_variance(128, &shot_only),
+        linear_variance(255, &shot_only),
+    );
+    assert!(
+        bright > 3.0 * dim,
+        "variance {bright} at white vs {dim} at 128"
+    );
+    // Read noise alone (σ = 0.02 in linear light; shot noise 1e-4) does not depend on it.
+    let read_only = DarkParams {
+        exposure: 1.0,
+        full_well_e: 1e8,
+        read_noise_e: 2e6,
+        ..shot_only
+    };
+    let (dim, bright) = (
+        linear_variance(64, &read_only),
+        linear_variance(200, &read_only),
+    );
+    assert!(
+        bright < 1.5 * dim && dim < 1.5 * bright,
+        "read-noise variance {bright} vs {dim}"
+    );
+}
+
+#[test]
+fn degrade_subcommand_writes_the_pixels_eval_sees() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (w, h) = (64, 48);
+    let day = gradient(w, h);
+    let input = tmp.path().join("0002.png");
+    image::GrayImage::from_raw(w as u32, h as u32, day.clone())
+        .unwrap()
+        .save(&input)
+        .unwrap();
+    for (condition, expected) in [
+        (
+            "dark",
+            degrade_dark(&day, w, h, "sub/0002.jpg", &DarkParams::default()).unwrap(),
+        ),
+        (
+            "night",
+            degrade_night(&day, w, h, "sub/0002.jpg", &NightParams::default()),
+        ),
+    ] {
+        let out = tmp.path().join(format!("{condition}.png"));
+        let output = Command::new(env!("CARGO_BIN_EXE_hfmap"))
+            .args([
+                "degrade",
+                "--condition",
+                condition,
+                "--name",
+                "sub/0002.jpg",
+                "--in",
+            ])
+            .arg(&input)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        let written = image::open(&out).unwrap().into_luma8();
+        assert_eq!(written.dimensions(), (w as u32, h as u32));
+        assert_eq!(written.into_raw(), expected, "{condition}");
     }
 }
 
@@ -335,7 +467,7 @@ fn eval_on_fountain_writes_the_report_results_plot_and_match_figures() {
             "--threads",
             "2",
             "--conditions",
-            "day,night",
+            "day,night,dark",
             "--baseline",
         ])
         .arg(&baseline)
@@ -353,11 +485,11 @@ fn eval_on_fountain_writes_the_report_results_plot_and_match_figures() {
     let results = read_csv(&out.join("results.csv")).unwrap();
     assert_eq!(
         results.len(),
-        2 * queries.len(),
+        3 * queries.len(),
         "one row per query and condition"
     );
     for (r, (condition, query)) in results.iter().zip(
-        ["day", "night"]
+        ["day", "night", "dark"]
             .iter()
             .flat_map(|c| queries.iter().map(move |q| (*c, q))),
     ) {
@@ -381,10 +513,15 @@ fn eval_on_fountain_writes_the_report_results_plot_and_match_figures() {
         "object-scale",
         "| hfloc | day |",
         "| hfloc | night |",
+        "| hfloc | dark |",
         "| colmap-sift | day |",
         "Timings",
         "fountain-P11",
         "night: intensities",
+        "dark: intensities",
+        "full well 6000 e⁻",
+        "read noise of σ = 3 e⁻",
+        "JPEG-encoded at quality 85",
     ] {
         assert!(
             report.contains(expected),
@@ -396,7 +533,7 @@ fn eval_on_fountain_writes_the_report_results_plot_and_match_figures() {
     assert!(plot.width() > 100 && plot.height() > 100);
     for query in &queries {
         let stem = Path::new(query).file_stem().unwrap().to_string_lossy();
-        for suffix in ["", "_night"] {
+        for suffix in ["", "_night", "_dark"] {
             let figure = out.join(format!("matches/fountain-P11_{stem}{suffix}.png"));
             let img = image::open(&figure).unwrap_or_else(|e| panic!("{}: {e}", figure.display()));
             assert_eq!(img.width(), 2 * 1024, "query beside reference");

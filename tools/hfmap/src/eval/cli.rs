@@ -3,19 +3,64 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use clap::{Args, ValueEnum};
+use clap::Args;
 use hfloc_core::ransac::PnpRansacConfig;
 use hfloc_map::Map;
 use hfloc_runtime::localizer::LocalizerConfig;
 use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, ModelArgs};
 
+use super::dark::DarkParams;
 use super::night::NightParams;
-use super::{Condition, EvalConfig, find_scenes, run_eval};
+use super::{Condition, Degradations, EvalConfig, find_scenes, run_eval};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum ConditionArg {
-    Day,
-    Night,
+/// The parameters of the degraded conditions, shared by `hfmap eval` and `hfmap degrade`.
+#[derive(Debug, Clone, Args)]
+pub struct DegradationArgs {
+    /// Night darkening exponent.
+    #[arg(long, default_value_t = NightParams::default().gamma)]
+    pub night_gamma: f64,
+    /// Night sensor noise, 8-bit levels.
+    #[arg(long, default_value_t = NightParams::default().noise_sigma)]
+    pub night_noise: f64,
+    /// Night blur, pixels.
+    #[arg(long, default_value_t = NightParams::default().blur_sigma)]
+    pub night_blur: f64,
+    /// Dark: factor on the linear signal (the shorter exposure).
+    #[arg(long, default_value_t = DarkParams::default().exposure)]
+    pub dark_exposure: f64,
+    /// Dark: electrons at linear 1 before the exposure factor (sets the shot noise).
+    #[arg(long, default_value_t = DarkParams::default().full_well_e)]
+    pub dark_full_well: f64,
+    /// Dark: read noise, electrons.
+    #[arg(long, default_value_t = DarkParams::default().read_noise_e)]
+    pub dark_read_noise: f64,
+    /// Dark: blur, pixels.
+    #[arg(long, default_value_t = DarkParams::default().blur_sigma)]
+    pub dark_blur: f64,
+    /// Dark: JPEG quality, 1–100 (0: no JPEG).
+    #[arg(long, default_value_t = DarkParams::default().jpeg_quality.unwrap_or(0))]
+    pub dark_jpeg_quality: u8,
+}
+
+impl DegradationArgs {
+    pub fn degradations(&self) -> Degradations {
+        Degradations {
+            night: NightParams {
+                gamma: self.night_gamma,
+                noise_sigma: self.night_noise,
+                blur_sigma: self.night_blur,
+                ..NightParams::default()
+            },
+            dark: DarkParams {
+                exposure: self.dark_exposure,
+                full_well_e: self.dark_full_well,
+                read_noise_e: self.dark_read_noise,
+                blur_sigma: self.dark_blur,
+                jpeg_quality: (self.dark_jpeg_quality > 0).then_some(self.dark_jpeg_quality),
+                ..DarkParams::default()
+            },
+        }
+    }
 }
 
 #[derive(Debug, Args)]
@@ -37,9 +82,10 @@ pub struct EvalArgs {
     pub sizes: InputSizeArgs,
     #[command(flatten)]
     pub detector: DetectorArgs,
-    /// Query conditions, comma-separated: day (as recorded), night (degraded).
+    /// Query conditions, comma-separated: day (as recorded), night (darker tone curve, mild
+    /// noise), dark (short exposure: shot and read noise, blur, JPEG).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "day")]
-    pub conditions: Vec<ConditionArg>,
+    pub conditions: Vec<Condition>,
     /// Another method's results.csv to merge into the tables and the plot; repeatable.
     #[arg(long)]
     pub baseline: Vec<PathBuf>,
@@ -61,15 +107,8 @@ pub struct EvalArgs {
     /// Inliers needed to accept a pose.
     #[arg(long, default_value_t = 12)]
     pub min_inliers: usize,
-    /// Night darkening exponent.
-    #[arg(long, default_value_t = NightParams::default().gamma)]
-    pub night_gamma: f64,
-    /// Night sensor noise, 8-bit levels.
-    #[arg(long, default_value_t = NightParams::default().noise_sigma)]
-    pub night_noise: f64,
-    /// Night blur, pixels.
-    #[arg(long, default_value_t = NightParams::default().blur_sigma)]
-    pub night_blur: f64,
+    #[command(flatten)]
+    pub degradations: DegradationArgs,
     /// Skip the per-query match figures.
     #[arg(long)]
     pub no_match_figures: bool,
@@ -96,11 +135,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         None => args.model.settings(&args.sizes, &args.detector)?,
     };
     let mut conditions = Vec::new();
-    for c in &args.conditions {
-        let c = match c {
-            ConditionArg::Day => Condition::Day,
-            ConditionArg::Night => Condition::Night,
-        };
+    for &c in &args.conditions {
         if !conditions.contains(&c) {
             conditions.push(c);
         }
@@ -125,12 +160,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             ..defaults
         },
         conditions,
-        night: NightParams {
-            gamma: args.night_gamma,
-            noise_sigma: args.night_noise,
-            blur_sigma: args.night_blur,
-            ..NightParams::default()
-        },
+        degradations: args.degradations.degradations(),
         baselines: args.baseline.clone(),
         method: args.method.clone(),
         out: args.out.clone(),
@@ -147,5 +177,58 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         outcome.plot.display(),
         outcome.match_figures.len()
     );
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct DegradeArgs {
+    /// The condition to apply.
+    #[arg(long, value_enum)]
+    pub condition: Condition,
+    /// Image to degrade (decoded to grayscale as `hfmap eval` decodes queries).
+    #[arg(long = "in")]
+    pub input: PathBuf,
+    /// Query name that seeds the noise, as in queries.txt; default: the file name of --in.
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Grayscale PNG to write (lossless, so the degraded pixels come back exactly).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub degradations: DegradationArgs,
+}
+
+/// Runs `hfmap degrade`: one query image as `hfmap eval` sees it under a condition.
+pub fn degrade(args: &DegradeArgs) -> Result<()> {
+    let degradations = args.degradations.degradations();
+    if let Some((name, value, why)) = degradations.invalid() {
+        anyhow::bail!("invalid {name} {value}: {why}");
+    }
+    let name = match &args.name {
+        Some(name) => name.clone(),
+        None => args
+            .input
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .with_context(|| format!("{} has no file name", args.input.display()))?,
+    };
+    let image = hfloc_net::load_gray(&args.input)?;
+    let pixels = degradations
+        .apply(
+            args.condition,
+            &image.pixels,
+            image.width,
+            image.height,
+            &name,
+        )
+        .with_context(|| format!("degrading {}", args.input.display()))?;
+    let size = |v: usize| u32::try_from(v).context("image too large");
+    let gray = image::GrayImage::from_raw(size(image.width)?, size(image.height)?, pixels)
+        .context("degraded pixels do not fill the image")?;
+    let mut png = std::io::Cursor::new(Vec::new());
+    gray.write_to(&mut png, image::ImageFormat::Png)
+        .context("encoding PNG")?;
+    hfloc_map::atomic::write_atomically(&args.out, png.get_ref())
+        .with_context(|| format!("writing {}", args.out.display()))?;
     Ok(())
 }

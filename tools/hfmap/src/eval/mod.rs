@@ -2,13 +2,15 @@
 //!
 //! Per scene: build the map from `references.txt` (or take a given one), localize every image
 //! of `queries.txt` with the device's [`Localizer`] (the same code `hfloc localize` runs),
-//! optionally after a reproducible night degradation, and score the poses against
+//! optionally after a reproducible degradation (`night`, `dark`), and score the poses against
 //! `images.txt`. The output folder receives `results.csv` (one row per query),
 //! `report.md` (recall, median errors and per-stage timings per scene and method, like the
 //! paper's Tables 4 and 5), `cumulative_errors.png` (its Figure 6) and one match figure per
 //! query under `matches/`. Baselines' `results.csv` files merge into the tables and the plot.
 
 pub mod cli;
+pub mod conditions;
+pub mod dark;
 pub mod error;
 pub mod figures;
 pub mod night;
@@ -36,32 +38,14 @@ use crate::triangulation::TriangulationParams;
 use crate::verify::MatchParams;
 use hfloc_runtime::settings::ExtractorSettings;
 
+pub use conditions::{Condition, Degradations};
 pub use error::EvalError;
 use figures::{ErrorCurve, MatchLine, draw_cumulative_errors, draw_matches};
-use night::{NightParams, degrade_night};
 use results::{QueryRecord, Timings, read_csv, write_csv};
 use scoring::pose_errors;
 
 /// The query list of a dataset folder.
 pub const DATASET_QUERIES: &str = "queries.txt";
-
-/// Lighting condition of the queries.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Condition {
-    /// The images as recorded.
-    Day,
-    /// Degraded by [`degrade_night`].
-    Night,
-}
-
-impl Condition {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Day => "day",
-            Self::Night => "night",
-        }
-    }
-}
 
 /// Everything `hfmap eval` needs.
 #[derive(Debug, Clone, PartialEq)]
@@ -78,7 +62,8 @@ pub struct EvalConfig {
     pub build_threads: usize,
     pub localizer: LocalizerConfig,
     pub conditions: Vec<Condition>,
-    pub night: NightParams,
+    /// Parameters of the degraded conditions.
+    pub degradations: Degradations,
     /// Other methods' `results.csv`, merged into the tables and the plot.
     pub baselines: Vec<PathBuf>,
     /// Method name of this run in the tables and `results.csv`.
@@ -181,19 +166,11 @@ impl EvalConfig {
             return Err(EvalError::InvalidParameter {
                 name: "conditions",
                 value: String::new(),
-                why: "give day, night or both",
+                why: "give at least one of day, night, dark",
             });
         }
-        let n = &self.night;
-        if !(n.gamma > 0.0 && n.noise_sigma >= 0.0 && n.blur_sigma >= 0.0) {
-            return Err(EvalError::InvalidParameter {
-                name: "night parameters",
-                value: format!(
-                    "gamma {}, noise {}, blur {}",
-                    n.gamma, n.noise_sigma, n.blur_sigma
-                ),
-                why: "gamma must be positive and the sigmas non-negative",
-            });
+        if let Some((name, value, why)) = self.degradations.invalid() {
+            return Err(EvalError::InvalidParameter { name, value, why });
         }
         if self.method.is_empty() || self.method.contains([',', '\n']) {
             return Err(EvalError::InvalidParameter {
@@ -399,14 +376,11 @@ fn evaluate_scene(
                 context: format!("{scene}/{name}"),
                 source,
             })?;
-            if condition == Condition::Night {
-                image.pixels = degrade_night(
-                    &image.pixels,
-                    image.width,
-                    image.height,
-                    name,
-                    &config.night,
-                );
+            if condition != Condition::Day {
+                image.pixels = config
+                    .degradations
+                    .apply(condition, &image.pixels, image.width, image.height, name)
+                    .map_err(|e| bad(format!("{} degradation: {e}", condition.name())))?;
             }
             let camera = if (truth.camera.width as usize, truth.camera.height as usize)
                 == (image.width, image.height)

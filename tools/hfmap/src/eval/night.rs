@@ -34,14 +34,14 @@ impl Default for NightParams {
 }
 
 /// FNV-1a of the query name: a stable per-image seed component.
-fn name_hash(name: &str) -> u64 {
+pub(super) fn name_hash(name: &str) -> u64 {
     name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
         (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
     })
 }
 
 /// A standard normal sample (Box-Muller; the second value is discarded for simplicity).
-fn standard_normal(rng: &mut Rng) -> f64 {
+pub(super) fn standard_normal(rng: &mut Rng) -> f64 {
     let u1 = 1.0 - rng.next_f64(); // (0, 1]: ln is finite
     let u2 = rng.next_f64();
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
@@ -84,6 +84,18 @@ fn convolve(
     }
 }
 
+/// Separable Gaussian blur of σ = `sigma` pixels in place, edges clamped; none for `sigma` 0
+/// or values that do not fill `width × height`.
+pub(super) fn blur(values: &mut [f64], width: usize, height: usize, sigma: f64) {
+    let n = width * height;
+    if sigma > 0.0 && values.len() == n && n > 0 {
+        let kernel = gaussian_kernel(sigma);
+        let mut tmp = vec![0.0; n];
+        convolve(values, &mut tmp, width, height, &kernel, true);
+        convolve(&tmp, values, width, height, &kernel, false);
+    }
+}
+
 /// The night version of an 8-bit grayscale image (`width × height`, tightly packed), named
 /// `name` for the noise seed.
 pub fn degrade_night(
@@ -98,12 +110,7 @@ pub fn degrade_night(
         .iter()
         .map(|&p| (f64::from(p) / 255.0).powf(params.gamma))
         .collect();
-    if params.blur_sigma > 0.0 && n == width * height && n > 0 {
-        let kernel = gaussian_kernel(params.blur_sigma);
-        let mut tmp = vec![0.0; n];
-        convolve(&values, &mut tmp, width, height, &kernel, true);
-        convolve(&tmp, &mut values, width, height, &kernel, false);
-    }
+    blur(&mut values, width, height, params.blur_sigma);
     let mut rng = Rng::new(params.seed ^ name_hash(name));
     values
         .into_iter()

@@ -243,13 +243,34 @@ pub fn render_report(ctx: &ReportContext<'_>) -> String {
         let _ = writeln!(out, "- map of {scene}: `{}`", link(&config.out, map));
     }
     if config.conditions.contains(&super::Condition::Night) {
-        let n = &config.night;
+        let n = &config.degradations.night;
         let _ = writeln!(
             out,
             "- night: intensities v in [0, 1] become v^{} (darker), then a Gaussian blur of σ = {} px, then \
              Gaussian noise of σ = {}/255, rounded and clamped; the noise is seeded by {:#x} and the query's name, so \
              every run degrades every query identically",
             n.gamma, n.blur_sigma, n.noise_sigma, n.seed
+        );
+    }
+    if config.conditions.contains(&super::Condition::Dark) {
+        let d = &config.degradations.dark;
+        let jpeg = d.jpeg_quality.map_or("no JPEG".to_owned(), |q| {
+            format!("JPEG-encoded at quality {q} and decoded")
+        });
+        let _ = writeln!(
+            out,
+            "- dark: intensities v in [0, 1] linearised (v^{}), a Gaussian blur of σ = {} px, the exposure scaled \
+             by {}, then in electrons (full well {} e⁻ at linear 1, so {:.0} e⁻ at white) Gaussian shot noise of \
+             variance equal to the signal and read noise of σ = {} e⁻, back to display gamma (v^(1/{})), rounded and \
+             clamped to 8 bits, {jpeg}; seeded by {:#x} and the query's name",
+            d.gamma,
+            d.blur_sigma,
+            d.exposure,
+            d.full_well_e,
+            d.exposure * d.full_well_e,
+            d.read_noise_e,
+            d.gamma,
+            d.seed
         );
     }
     for b in &config.baselines {

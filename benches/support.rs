@@ -424,6 +424,7 @@ pub fn assemble_map(
                 threshold: 0.005,
                 border: 4,
                 subpixel: false,
+                exposure_target: 0.0,
             },
             local_desc_dim: spec.dim as u32,
             global_desc_dim: global_dim as u32,

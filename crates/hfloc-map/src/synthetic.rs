@@ -247,6 +247,7 @@ pub fn synthetic_map(spec: &SyntheticSpec) -> MapData {
                 threshold: 0.005,
                 border: 4,
                 subpixel: false,
+                exposure_target: 0.0,
             },
             local_desc_dim: spec.local_desc_dim,
             global_desc_dim: spec.global_desc_dim,

@@ -69,13 +69,13 @@ fn unknown_version_is_refused_naming_found_and_supported() {
             err,
             MapError::UnsupportedVersion {
                 found: 7,
-                supported: 2
+                supported: 3
             }
         ),
         "{err}"
     );
     let message = err.to_string();
-    assert!(message.contains('7') && message.contains('2'), "{message}");
+    assert!(message.contains('7') && message.contains('3'), "{message}");
 }
 
 #[test]

@@ -7,7 +7,7 @@ use crate::NetError;
 use crate::contract::OutputLayout;
 use crate::model::{Model, ModelConfig};
 use crate::postprocess::{DetectorConfig, KeypointDetector, sample_descriptors};
-use crate::preprocess::Resampler;
+use crate::preprocess::{Resampler, normalize_exposure};
 
 /// The networks one extractor runs: the paper's HF-Net, or its two-network configuration.
 // One value per extractor, built at start-up and never moved on the hot path: boxing the
@@ -235,6 +235,10 @@ impl FeatureExtractor {
         let local_resampler =
             resampler_for(&mut self.local_resampler, width, height, local.layout());
         local.with_input(|input| local_resampler.resample(pixels, stride, input))??;
+        let exposure_target = self.detector.config().exposure_target;
+        if exposure_target > 0.0 {
+            local.with_input(|input| normalize_exposure(input, exposure_target))?;
+        }
         let scale = local_resampler.scale_to_source();
         timings.preprocess_ms = ms_since(t0);
 
@@ -290,6 +294,9 @@ impl FeatureExtractor {
             let resampler =
                 resampler_for(&mut self.global_resampler, width, height, global.layout());
             global.with_input(|input| resampler.resample(pixels, stride, input))??;
+            if exposure_target > 0.0 {
+                global.with_input(|input| normalize_exposure(input, exposure_target))?;
+            }
             timings.preprocess_ms += ms_since(t3);
             let t4 = Instant::now();
             let outputs = global.run()?;

@@ -19,5 +19,7 @@ pub use extractor::{ExtractTimings, FeatureExtractor, Features, ModelSet};
 #[cfg(target_arch = "x86_64")]
 pub use model::EXCLUDED_TRACT_KERNELS;
 pub use model::{Model, ModelConfig, ModelOutputs, NodeProfile, declared_input_size};
-pub use postprocess::{DetectorConfig, KeypointDetector, sample_descriptors};
-pub use preprocess::{GrayImage, Resampler, load_gray};
+pub use postprocess::{
+    DEFAULT_EXPOSURE_TARGET, DetectorConfig, KeypointDetector, sample_descriptors,
+};
+pub use preprocess::{GrayImage, Resampler, load_gray, normalize_exposure};

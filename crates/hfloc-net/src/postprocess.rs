@@ -18,7 +18,16 @@ pub struct DetectorConfig {
     /// the score map is the network's input grid, so at a low input size an integer position
     /// alone costs a source-pixel quantisation of half the resize factor.
     pub subpixel: bool,
+    /// Before inference, brighten the frame so that its 99th percentile reaches this level in
+    /// [0, 1] ([`crate::preprocess::normalize_exposure`]; 0: off). Keypoints and descriptors
+    /// both depend on it, so it is recorded with the detector.
+    pub exposure_target: f32,
 }
+
+/// Default [`DetectorConfig::exposure_target`]: below every daytime frame of the evaluation
+/// scenes (their 99th percentiles are 0.57 to 0.83), so a day frame is left as it is and a
+/// dark one is lifted to where a dim day frame sits.
+pub const DEFAULT_EXPOSURE_TARGET: f32 = 0.55;
 
 impl Default for DetectorConfig {
     fn default() -> Self {
@@ -28,6 +37,7 @@ impl Default for DetectorConfig {
             threshold: 0.005,
             border: 4,
             subpixel: false,
+            exposure_target: DEFAULT_EXPOSURE_TARGET,
         }
     }
 }
@@ -273,6 +283,7 @@ mod tests {
             threshold: 0.01,
             border: 0,
             subpixel: false,
+            exposure_target: 0.0,
         };
         let mut d = KeypointDetector::new(KeypointLayout::Dense, 32, 32, cfg);
         let m = dense(32, 32, &[(10, 10, 0.9), (12, 13, 0.5), (10, 20, 0.7)]);
@@ -290,6 +301,7 @@ mod tests {
             threshold: 0.0,
             border: 0,
             subpixel: false,
+            exposure_target: 0.0,
         };
         let mut d = KeypointDetector::new(KeypointLayout::Dense, 16, 16, cfg);
         let peaks: Vec<_> = (0..5)
@@ -315,6 +327,7 @@ mod tests {
             threshold: 0.5,
             border: 0,
             subpixel: false,
+            exposure_target: 0.0,
         };
         let mut d = KeypointDetector::new(
             KeypointLayout::Cells {
@@ -362,6 +375,7 @@ mod tests {
             threshold: 0.1,
             border: 4,
             subpixel: false,
+            exposure_target: 0.0,
         };
         let mut d = KeypointDetector::new(KeypointLayout::Dense, 16, 16, cfg);
         let (mut k, mut s) = (Vec::new(), Vec::new());
@@ -378,6 +392,7 @@ mod tests {
             threshold: 0.01,
             border: 0,
             subpixel: true,
+            exposure_target: 0.0,
         };
         let mut d = KeypointDetector::new(KeypointLayout::Dense, 16, 16, cfg);
         // Peak at (5, 7), a third of its mass again to the right and none elsewhere.

@@ -154,6 +154,51 @@ impl Resampler {
     }
 }
 
+/// Bins of the exposure histogram: one per 8-bit level.
+const EXPOSURE_BINS: usize = 256;
+/// The level [`normalize_exposure`] brings to its target: the 99th percentile, so a few
+/// specular or saturated pixels do not hold a dark frame down.
+pub const EXPOSURE_PERCENTILE: f32 = 0.99;
+/// The largest gain [`normalize_exposure`] applies (3 stops): a black frame stays black
+/// instead of becoming amplified noise.
+pub const EXPOSURE_MAX_GAIN: f32 = 8.0;
+
+/// Brightens a network input (intensities in `[0, 1]`) so that its 99th percentile reaches
+/// `target`, by a gain in `[1, 8]` (a frame is never darkened), clipping at 1; returns the gain.
+///
+/// A dark frame then has the contrast the network was trained on (its augmentation varies
+/// brightness by ±50/255 and contrast 0.5–1.5, not a 4-stop underexposure); signal and shot
+/// noise scale alike, so the frame loses nothing it had. A 256-bin histogram on the stack, then
+/// one multiply per pixel: O(pixels), no allocation.
+pub fn normalize_exposure(input: &mut [f32], target: f32) -> f32 {
+    if input.is_empty() || target.is_nan() || target <= 0.0 {
+        return 1.0;
+    }
+    let mut histogram = [0u32; EXPOSURE_BINS];
+    let top = (EXPOSURE_BINS - 1) as f32;
+    for &v in input.iter() {
+        // `as usize` saturates (NaN to 0), so the index is always in range.
+        let bin = ((v * top).round() as usize).min(EXPOSURE_BINS - 1);
+        histogram[bin] += 1;
+    }
+    let rank = (EXPOSURE_PERCENTILE * (input.len() - 1) as f32).round() as u64;
+    let mut seen = 0u64;
+    let mut level = EXPOSURE_BINS - 1;
+    for (bin, &count) in histogram.iter().enumerate() {
+        seen += u64::from(count);
+        if seen > rank {
+            level = bin;
+            break;
+        }
+    }
+    let value = (level as f32).max(1.0) / top;
+    let gain = (target / value).clamp(1.0, EXPOSURE_MAX_GAIN);
+    if gain > 1.0 {
+        input.iter_mut().for_each(|v| *v = (*v * gain).min(1.0));
+    }
+    gain
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -187,6 +232,35 @@ mod tests {
         let mut dst = vec![0.0; 256];
         r.resample(&src, 64, &mut dst).unwrap();
         assert!(dst.iter().all(|v| (v - 0.5).abs() < 0.1), "{dst:?}");
+    }
+
+    #[test]
+    fn a_dark_frame_is_brightened_until_its_99th_percentile_reaches_the_target() {
+        // 1,000 pixels from 0 to 0.2: the 99th percentile is about 0.198.
+        let mut frame: Vec<f32> = (0..1000).map(|i| 0.2 * i as f32 / 999.0).collect();
+        let before = frame.clone();
+        let gain = normalize_exposure(&mut frame, 0.55);
+        assert!((gain - 0.55 / 0.2).abs() < 0.1, "gain {gain}");
+        for (a, b) in frame.iter().zip(&before) {
+            assert!((a - (b * gain).min(1.0)).abs() < 1e-6);
+        }
+        let p99 = frame[990];
+        assert!((p99 - 0.55).abs() < 0.02, "99th percentile {p99}");
+    }
+
+    #[test]
+    fn a_bright_frame_is_left_as_it_is_and_a_black_one_gains_at_most_eight() {
+        let mut bright: Vec<f32> = (0..1000).map(|i| i as f32 / 999.0).collect();
+        let before = bright.clone();
+        assert_eq!(normalize_exposure(&mut bright, 0.55), 1.0);
+        assert_eq!(bright, before, "never darkened, bit for bit");
+        let mut black = vec![0.0f32; 100];
+        black[0] = 0.01;
+        assert_eq!(normalize_exposure(&mut black, 0.55), EXPOSURE_MAX_GAIN);
+        assert!((black[0] - 0.08).abs() < 1e-6);
+        let mut off = before.clone();
+        assert_eq!(normalize_exposure(&mut off, 0.0), 1.0);
+        assert_eq!(normalize_exposure(&mut [], 0.55), 1.0);
     }
 
     #[test]

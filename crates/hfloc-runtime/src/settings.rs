@@ -107,6 +107,7 @@ impl ExtractorSettings {
             threshold: d.threshold,
             border: d.border as usize,
             subpixel: d.subpixel,
+            exposure_target: d.exposure_target,
         };
         Self::new(model, global_model, local, global, detector)
     }
@@ -158,6 +159,7 @@ impl ExtractorSettings {
                 threshold: self.detector.threshold,
                 border: size(self.detector.border),
                 subpixel: self.detector.subpixel,
+                exposure_target: self.detector.exposure_target,
             },
             local_desc_dim: 0,
             global_desc_dim: 0,
@@ -281,6 +283,10 @@ mod cli {
         /// Refine keypoints to their 3x3 probability centroid [default: the map's, else off].
         #[arg(long)]
         pub subpixel: bool,
+        /// Brighten each frame before inference so its 99th percentile reaches this level in
+        /// [0, 1], by a gain of 1 to 8; 0: off [default: the map's, else 0.55].
+        #[arg(long)]
+        pub exposure_target: Option<f32>,
     }
 
     impl DetectorArgs {
@@ -314,6 +320,14 @@ mod cli {
                     if d.subpixel { "on" } else { "off" }.into(),
                 );
                 d.subpixel = true;
+            }
+            if let Some(v) = self.exposure_target {
+                warn(
+                    "exposure-target",
+                    v.to_string(),
+                    d.exposure_target.to_string(),
+                );
+                d.exposure_target = v;
             }
             d
         }
@@ -410,6 +424,8 @@ mod tests {
             (160, 120),
             DetectorConfig {
                 max_keypoints: 123,
+                subpixel: true,
+                exposure_target: 0.3,
                 ..DetectorConfig::default()
             },
         );
@@ -440,6 +456,8 @@ mod tests {
         assert_eq!((settings.local.width, settings.local.height), (320, 240));
         assert_eq!((settings.global.width, settings.global.height), (160, 120));
         assert_eq!(settings.detector.max_keypoints, 123);
+        assert!(settings.detector.subpixel);
+        assert_eq!(settings.detector.exposure_target, 0.3);
         assert_eq!(
             settings.detector.nms_radius,
             DetectorConfig::default().nms_radius

@@ -89,6 +89,7 @@ fn map_data(
                 threshold: 0.005,
                 border: 4,
                 subpixel: false,
+                exposure_target: 0.0,
             },
             local_desc_dim: dim as u32,
             global_desc_dim: global_dim as u32,

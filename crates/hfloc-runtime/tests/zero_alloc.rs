@@ -87,6 +87,7 @@ fn synthetic_map(width: u32, height: u32, dim: usize, global_dim: usize) -> MapD
                 threshold: 0.005,
                 border: 4,
                 subpixel: false,
+                exposure_target: 0.0,
             },
             local_desc_dim: dim as u32,
             global_desc_dim: global_dim as u32,

@@ -290,6 +290,7 @@ mod tests {
                 threshold: 0.005,
                 border: 4,
                 subpixel: false,
+                exposure_target: 0.0,
             },
             local_desc_dim: 0,
             global_desc_dim: 0,

@@ -61,8 +61,8 @@ pub fn render_info(
     let d = params.detector();
     let _ = writeln!(
         out,
-        "detector                 max {} keypoints, NMS radius {}, threshold {}, border {}, sub-pixel {}",
-        d.max_keypoints, d.nms_radius, d.threshold, d.border, d.subpixel
+        "detector                 max {} keypoints, NMS radius {}, threshold {}, border {}, sub-pixel {}, exposure target {}",
+        d.max_keypoints, d.nms_radius, d.threshold, d.border, d.subpixel, d.exposure_target
     );
     let _ = writeln!(
         out,

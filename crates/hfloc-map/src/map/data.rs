@@ -113,6 +113,8 @@ pub struct DetectorParams {
     pub border: u32,
     /// Keypoints refined to their 3x3 probability centroid.
     pub subpixel: bool,
+    /// Level the frame's 99th percentile was brightened to before inference; 0: off.
+    pub exposure_target: f32,
 }
 
 /// Camera intrinsics in COLMAP's convention.

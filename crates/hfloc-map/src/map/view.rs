@@ -262,6 +262,7 @@ impl ArchivedBuildParams {
             threshold: self.detector.threshold.to_native(),
             border: self.detector.border.to_native(),
             subpixel: self.detector.subpixel,
+            exposure_target: self.detector.exposure_target.to_native(),
         }
     }
     pub fn local_desc_dim(&self) -> u32 {

@@ -408,11 +408,12 @@ fn evaluate_scene(
                 })?;
             let record = score(config, scene, condition, name, &result, &truth.pose);
             log::info!(
-                "{scene}/{name} ({}): {} with {} inliers of {} matches, error {} m / {} deg, {:.0} ms",
+                "{scene}/{name} ({}): {} with {} inliers of {} matches of {} keypoints, error {} m / {} deg, {:.0} ms",
                 condition.name(),
                 record.status,
                 record.inliers,
                 result.matches,
+                result.keypoints,
                 record
                     .position_error_m
                     .map_or("-".into(), |e| format!("{e:.4}")),

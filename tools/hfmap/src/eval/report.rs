@@ -230,8 +230,14 @@ pub fn render_report(ctx: &ReportContext<'_>) -> String {
     let d = &spec.detector;
     let _ = writeln!(
         out,
-        "- detector: {} keypoints, NMS radius {}, threshold {}; inference threads {}",
-        d.max_keypoints, d.nms_radius, d.threshold, config.inference_threads
+        "- detector: {} keypoints, NMS radius {}, threshold {}, sub-pixel {}, exposure target {} (each frame's 99th \
+         percentile brightened to it, gain 1 to 8; 0: off); inference threads {}",
+        d.max_keypoints,
+        d.nms_radius,
+        d.threshold,
+        if d.subpixel { "on" } else { "off" },
+        d.exposure_target,
+        config.inference_threads
     );
     let l = &config.localizer;
     let _ = writeln!(

@@ -124,6 +124,38 @@ pub enum BuildError {
     Report { path: PathBuf, message: String },
     #[error("worker pool: {0}")]
     ThreadPool(String),
+    #[error("shard file {}: {problem}", path.display())]
+    ShardFile { path: PathBuf, problem: String },
+    #[error(
+        "shard file {} was made from {what} {found}, but this run's is {expected}: it belongs to \
+         another run (remove it, or give the run its own folder)",
+        path.display()
+    )]
+    ShardMismatch {
+        path: PathBuf,
+        what: &'static str,
+        found: String,
+        expected: String,
+    },
+    #[error("shard file {} is missing: run `hfmap stage {stage}` for shard {index}/{count} first", path.display())]
+    ShardMissing {
+        path: PathBuf,
+        stage: &'static str,
+        index: u32,
+        count: u32,
+    },
+    #[error("run manifest {}: {message}", path.display())]
+    Manifest { path: PathBuf, message: String },
+    #[error("shard {spec}: {why}")]
+    ShardSpec { spec: String, why: String },
+    #[error("{stage} shard {index}/{count}: {source}")]
+    InShard {
+        stage: &'static str,
+        index: u32,
+        count: u32,
+        #[source]
+        source: Box<BuildError>,
+    },
 }
 
 impl BuildError {

@@ -10,11 +10,11 @@ use std::time::Instant;
 
 use hfloc_net::{FeatureExtractor, Features, load_gray};
 use hfloc_runtime::settings::ExtractorSettings;
-use indicatif::ProgressBar;
 use rayon::prelude::*;
 
 use crate::error::BuildError;
 use crate::input::ReferenceImage;
+use crate::stages::StageProgress;
 
 /// Features of one reference image.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -78,7 +78,7 @@ pub fn extract_all(
     images: &[ReferenceImage],
     cameras: &[hfloc_map::map::MapCamera],
     pool: &rayon::ThreadPool,
-    progress: &ProgressBar,
+    progress: &StageProgress,
     require_global: bool,
 ) -> Result<Extraction, BuildError> {
     let start = Instant::now();
@@ -159,7 +159,7 @@ pub fn extract_all(
                     global: buffer.global.clone(),
                 };
                 drop(guard);
-                progress.inc(1);
+                progress.inc();
                 Ok(features)
             })
             .collect()

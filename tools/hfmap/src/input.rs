@@ -13,7 +13,7 @@ use crate::error::BuildError;
 use crate::geometry::View;
 
 /// Where one scene's inputs are.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct SceneSource {
     /// Scene name; prefixes image names (`<name>/<image>`) when a map holds several scenes.
     pub name: String,

@@ -13,7 +13,10 @@
 //! 7. [`assemble`]: PCA of the global descriptors and the map contents, written by
 //!    [`hfloc_map::write_map`];
 //!
-//! [`pipeline::build_map`] runs them all; [`info::render_info`] prints a map's statistics.
+//! [`pipeline::build_map`] runs them all in one process, through the stage functions of
+//! [`stages`]; [`run`] runs the same functions as separate processes (shards of a Slurm array
+//! job) with [`shard`] files between them, giving the same map. [`info::render_info`] prints a
+//! map's statistics.
 
 pub mod assemble;
 pub mod error;
@@ -25,6 +28,9 @@ pub mod input;
 pub mod pairs;
 pub mod pipeline;
 pub mod report;
+pub mod run;
+pub mod shard;
+pub mod stages;
 pub mod tracks;
 pub mod triangulation;
 pub mod verify;

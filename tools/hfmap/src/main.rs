@@ -1,5 +1,6 @@
-//! `hfmap`: the host binary. `build` compiles a map from posed reference images, `info` prints
-//! a map's statistics.
+//! `hfmap`: the host binary. `build` compiles a map from posed reference images, `stage` runs
+//! the same build as separate sharded stages (a Slurm array job per stage), `info` prints a
+//! map's statistics.
 
 use std::path::PathBuf;
 
@@ -14,6 +15,7 @@ use hfmap::input::SceneSource;
 use hfmap::pairs::PairParams;
 use hfmap::pipeline::{BuildConfig, build_map};
 use hfmap::report::{read_report, report_path};
+use hfmap::run::{Run, ShardSpec, plan};
 use hfmap::triangulation::TriangulationParams;
 use hfmap::verify::MatchParams;
 
@@ -32,6 +34,10 @@ struct Cli {
 enum Command {
     /// Build a map from reference images with known poses (a COLMAP model).
     Build(Box<BuildArgs>),
+    /// Run the build as separate stages with files between them, each parallel stage in
+    /// shards (`plan` once, then `extract`, `pairs`, `match`, `reduce`): see tools/cluster/.
+    #[command(subcommand)]
+    Stage(StageCommand),
     /// Print a map's statistics and its size per component.
     Info(InfoArgs),
     /// Build maps, localize the queries with the device's localizer and score them (report,
@@ -114,6 +120,60 @@ struct BuildArgs {
     out: PathBuf,
 }
 
+#[derive(Debug, Subcommand)]
+enum StageCommand {
+    /// Check the inputs and write the run manifest (`<run>/run.toml`): sources, settings,
+    /// model hash, image list hash and the shard counts every later stage follows.
+    Plan(Box<PlanArgs>),
+    /// Extract the features of one shard of the references (all shards without --shard or a
+    /// Slurm array); complete shards are skipped.
+    Extract(ShardArgs),
+    /// Select the pairs to match (needs every extraction shard: retrieval compares all
+    /// global descriptors).
+    Pairs(StageArgs),
+    /// Match and verify one shard of the pairs (all shards without --shard or a Slurm
+    /// array); complete shards are skipped.
+    Match(ShardArgs),
+    /// Build tracks, triangulate, and write the map and its build report to the plan's --out.
+    Reduce(StageArgs),
+}
+
+#[derive(Debug, Args)]
+struct PlanArgs {
+    #[command(flatten)]
+    build: BuildArgs,
+    /// Run folder on storage every node of the cluster sees.
+    #[arg(long)]
+    run: PathBuf,
+    /// Extraction shards (the extract array's size).
+    #[arg(long, default_value_t = 1)]
+    extract_shards: u32,
+    /// Matching shards (the match array's size).
+    #[arg(long, default_value_t = 1)]
+    match_shards: u32,
+}
+
+#[derive(Debug, Args)]
+struct StageArgs {
+    /// Run folder written by `hfmap stage plan`.
+    #[arg(long)]
+    run: PathBuf,
+    /// Worker threads; default: SLURM_CPUS_PER_TASK, else every core.
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Debug, Args)]
+struct ShardArgs {
+    #[command(flatten)]
+    stage: StageArgs,
+    /// This task's shard `I/N` (I from 0); default: the Slurm array task's position
+    /// (SLURM_ARRAY_TASK_ID − SLURM_ARRAY_TASK_MIN over SLURM_ARRAY_TASK_COUNT), else every
+    /// shard in turn.
+    #[arg(long)]
+    shard: Option<String>,
+}
+
 #[derive(Debug, Args)]
 struct InfoArgs {
     /// Map file.
@@ -130,12 +190,80 @@ fn main() -> Result<()> {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("info")).init();
     match Cli::parse().command {
         Command::Build(args) => build(&args),
+        Command::Stage(command) => stage(command),
         Command::Info(args) => info(&args),
         Command::Eval(args) => hfmap::eval::cli::run(&args),
     }
 }
 
 fn build(args: &BuildArgs) -> Result<()> {
+    build_map(&build_config(args)?)
+        .with_context(|| format!("building map {}", args.out.display()))?;
+    Ok(())
+}
+
+/// Worker threads of a stage: as given, else the CPUs Slurm allotted, else every core.
+fn stage_threads(given: Option<usize>) -> usize {
+    given
+        .or_else(|| {
+            std::env::var("SLURM_CPUS_PER_TASK")
+                .ok()
+                .and_then(|v| v.trim().parse().ok())
+        })
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+/// The shard given on the command line, else the Slurm array task's, else none (every shard).
+fn shard_of(args: &ShardArgs) -> Result<Option<ShardSpec>> {
+    match &args.shard {
+        Some(spec) => Ok(Some(spec.parse()?)),
+        None => Ok(ShardSpec::from_slurm(|name| std::env::var(name).ok())?),
+    }
+}
+
+fn open_run(args: &StageArgs) -> Result<Run> {
+    Run::open(&args.run, stage_threads(args.threads))
+        .with_context(|| format!("opening run {}", args.run.display()))
+}
+
+fn stage(command: StageCommand) -> Result<()> {
+    match command {
+        StageCommand::Plan(args) => {
+            plan(
+                &build_config(&args.build)?,
+                &args.run,
+                args.extract_shards,
+                args.match_shards,
+            )
+            .with_context(|| format!("planning run {}", args.run.display()))?;
+        }
+        StageCommand::Extract(args) => {
+            let shard = shard_of(&args)?;
+            open_run(&args.stage)?
+                .extract(shard)
+                .with_context(|| format!("run {}: extraction", args.stage.run.display()))?;
+        }
+        StageCommand::Pairs(args) => {
+            open_run(&args)?
+                .pairs()
+                .with_context(|| format!("run {}: pair selection", args.run.display()))?;
+        }
+        StageCommand::Match(args) => {
+            let shard = shard_of(&args)?;
+            open_run(&args.stage)?
+                .match_pairs(shard)
+                .with_context(|| format!("run {}: matching", args.stage.run.display()))?;
+        }
+        StageCommand::Reduce(args) => {
+            open_run(&args)?
+                .reduce()
+                .with_context(|| format!("run {}: reduce", args.run.display()))?;
+        }
+    }
+    Ok(())
+}
+
+fn build_config(args: &BuildArgs) -> Result<BuildConfig> {
     let sources = match (&args.colmap, &args.images) {
         (Some(colmap), Some(images)) => {
             let name = colmap
@@ -160,7 +288,7 @@ fn build(args: &BuildArgs) -> Result<()> {
     let threads = args
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let config = BuildConfig {
+    Ok(BuildConfig {
         sources,
         extractor: args.model.settings(&args.sizes, &args.detector)?,
         threads,
@@ -187,9 +315,7 @@ fn build(args: &BuildArgs) -> Result<()> {
         out: args.out.clone(),
         progress: !args.no_progress,
         dry_run: args.dry_run,
-    };
-    build_map(&config).with_context(|| format!("building map {}", args.out.display()))?;
-    Ok(())
+    })
 }
 
 #[allow(clippy::print_stdout)] // the statistics are the command's output

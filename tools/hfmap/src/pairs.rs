@@ -34,7 +34,7 @@ const GRID: usize = 5;
 const DEPTH_FACTORS: [f64; 3] = [0.5, 1.0, 2.0];
 
 /// Pair selection parameters.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PairParams {
     /// Largest angle between two viewing directions for a pose pair.
     pub max_view_angle_deg: f64,

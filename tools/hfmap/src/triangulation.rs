@@ -18,7 +18,7 @@ use crate::geometry::View;
 use crate::tracks::Track;
 
 /// Point acceptance parameters.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TriangulationParams {
     /// Fewest observations of a kept point (at least 2).
     pub min_views: usize,

@@ -15,7 +15,7 @@ use crate::geometry::View;
 use crate::pairs::ImagePair;
 
 /// Matching and verification parameters.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MatchParams {
     /// Lowe ratio on descriptor distances, in `(0, 1]`.
     pub ratio: f32,

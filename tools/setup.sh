@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Installs what hfloc's build needs on a fresh Debian machine (the demo needs nothing more);
-# with --tests also the Python model tooling and the CI test models the test suite runs.
+# with --tests also the Python model tooling, the CI test models the test suite runs, and
+# Slurm (slurm-wlm, munge) for the sharded-build test under a real scheduler.
 # Idempotent: a second run only checks.
 #
 #   bash tools/setup.sh           # build prerequisites (tools/demo.sh)
-#   bash tools/setup.sh --tests   # and Python + test models (tools/test.sh)
+#   bash tools/setup.sh --tests   # and Python + test models + Slurm (tools/test.sh)
 set -euo pipefail
 tests=0
 case "${1:-}" in
@@ -33,6 +34,14 @@ if ! compgen -G "/usr/lib/llvm-*/lib/libclang.so*" >/dev/null \
 fi
 
 if [ "$tests" = 1 ]; then
+  # A one-node Slurm for the scheduler test (tests/tests/slurm.rs, tools/cluster/): Debian's
+  # slurm-wlm and munge. Test for the very binaries the test starts.
+  if ! command -v slurmctld slurmd sbatch squeue munged >/dev/null 2>&1; then
+    log "installing slurm-wlm and munge (the Slurm test's one-node cluster)"
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq && apt-get install -y -qq slurm-wlm munge >/dev/null
+  fi
+
   # Python model tooling: Debian's CPU PyTorch, a venv with onnx and onnxruntime.
   bash tools/model/setup.sh
 

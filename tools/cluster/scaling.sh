@@ -8,6 +8,9 @@
 #      (tools/hfmap/examples/reduce_synthetic.rs) under /usr/bin/time -v.
 #
 #   bash tools/cluster/scaling.sh OUT_DIR        # hfmap and the example built in target/debug
+#
+# PARTS (default "1 2 3") picks the measurements; REPEATS (default 3) how many times part 1
+# alternates 1 and 2 workers (the machine is shared: alternating spreads the others' load).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
 out=${1:?usage: scaling.sh OUT_DIR}
@@ -24,12 +27,16 @@ export RUST_LOG=info
   echo "load before: $(cut -d' ' -f1-3 /proc/loadavg)"
 } | tee "$out/machine.txt"
 
+parts=${PARTS:-1 2 3}
+has() { [[ " $parts " == *" $1 "* ]]; }
 joint=()
 for s in "${scenes[@]}"; do joint+=(--dataset "$data/$s"); done
 
 # 1. Workers: the same plan, shards run one after the other (1 worker) or side by side (2).
+for rep in $(seq "${REPEATS:-3}"); do
 for workers in 1 2; do
-  run=$out/workers-$workers
+  has 1 || continue
+  run=$out/workers-$workers-$rep
   rm -rf "$run"
   "$hfmap" stage plan "${joint[@]}" --model "$model" --no-progress --out "$run/map.hfmap" \
     --run "$run" --extract-shards 2 --match-shards 2 2>/dev/null
@@ -44,14 +51,16 @@ for workers in 1 2; do
       for p in "${pids[@]}"; do wait "$p"; done
     fi
     t1=$(date +%s.%N)
-    echo "workers $workers $stage $(echo "$t1 - $t0" | bc) s" | tee -a "$out/workers.txt"
+    echo "rep $rep workers $workers $stage $(echo "$t1 - $t0" | bc) s (load $(cut -d' ' -f1 /proc/loadavg))" | tee -a "$out/workers.txt"
   done
   "$hfmap" stage reduce --run "$run" --threads 1 2>>"$run/log"
-  grep -E "extracted|pairs \(|verified within|points from|tracks from" "$run/log" >>"$out/workers.txt" || true
+  grep -E "extracted|verified within" "$run/log" >>"$out/workers.txt" || true
+done
 done
 
 # 2. Stage times against size.
 for s in "${scenes[@]}" joint; do
+  has 2 || continue
   name=${s##*/}
   if [ "$s" = joint ]; then args=("${joint[@]}"); else args=(--dataset "$data/$s"); fi
   "$hfmap" build "${args[@]}" --model "$model" --no-progress --threads 2 \
@@ -69,7 +78,9 @@ PY
 done
 
 # 3. The reduce's memory against observations (2000 keypoints of D = 256 per image).
-for spec in "250 120000" "500 240000" "1000 480000" "2000 960000"; do
+# The last one has a quarter of the observations per keypoint, to tell the two apart.
+for spec in "250 120000" "500 240000" "1000 480000" "2000 960000" "1000 120000"; do
+  has 3 || continue
   read -r images points <<<"$spec"
   for reduce in 0 1; do
     /usr/bin/time -v "$synthetic" --images "$images" --keypoints 2000 --points "$points" \

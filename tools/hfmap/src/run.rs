@@ -66,6 +66,7 @@ pub struct ExtractorEntry {
     pub threshold: f32,
     pub border: usize,
     pub subpixel: bool,
+    pub exposure_target: f32,
 }
 
 impl ExtractorEntry {
@@ -82,6 +83,7 @@ impl ExtractorEntry {
             threshold: s.detector.threshold,
             border: s.detector.border,
             subpixel: s.detector.subpixel,
+            exposure_target: s.detector.exposure_target,
         }
     }
 
@@ -97,6 +99,7 @@ impl ExtractorEntry {
                 threshold: self.threshold,
                 border: self.border,
                 subpixel: self.subpixel,
+                exposure_target: self.exposure_target,
             },
         )
     }

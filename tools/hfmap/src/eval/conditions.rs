@@ -10,9 +10,9 @@ use super::night::{NightParams, degrade_night};
 pub enum Condition {
     /// The images as recorded.
     Day,
-    /// A darker tone curve with mild constant noise and blur ([`degrade_night`]).
+    /// A darker tone curve with mild constant noise and blur.
     Night,
-    /// A short exposure on a real sensor: shot and read noise, blur, JPEG ([`degrade_dark`]).
+    /// A short exposure on a real sensor: shot and read noise, blur, JPEG.
     Dark,
 }
 

@@ -2,7 +2,7 @@
 # The main job on the bundled scene, with the committed HF-Net student (models/hfnet-fp32.onnx:
 # one network for keypoints, local and global descriptors): set up, compile a map of
 # maps/fountain-P11 from its references, localize its queries with the device binary, and
-# evaluate against the ground truth, day and night. Nothing is downloaded but packages.
+# evaluate against the ground truth, day, night and dark. Nothing is downloaded but packages.
 #
 # The map goes to build/maps/fountain-P11.hfmap, where firmware-config/*.toml look for it.
 # HFLOC_MODEL=models/hfnet-int8.onnx runs the same job with the int8 student.
@@ -34,6 +34,6 @@ cat "$out/poses.txt"
 
 log "evaluating against the ground truth (recall and timing tables)"
 "$bin/hfmap" eval --dataset "$scene" --map "$map" --model "$model" --method "HF-Net ($(basename "$model" .onnx))" \
-  --conditions day,night --out "$out/eval"
+  --conditions day,night,dark --out "$out/eval"
 cat "$out/eval/report.md"
 log "report, results.csv, cumulative_errors.png and match figures in $out/eval"

@@ -92,17 +92,18 @@ fn corrupt(path: &Path, problem: impl Into<String>) -> BuildError {
 
 /// Writes a shard atomically: a reader sees the old file, no file, or the whole new one.
 pub fn write_shard(path: &Path, provenance: &Provenance, payload: &[u8]) -> Result<(), BuildError> {
-    let mut header = Vec::with_capacity(HEADER_LEN);
-    header.extend_from_slice(&MAGIC);
-    header.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-    header.extend_from_slice(&(provenance.kind as u32).to_le_bytes());
-    header.extend_from_slice(&provenance.model_xxh3.to_le_bytes());
-    header.extend_from_slice(&provenance.settings_xxh3.to_le_bytes());
-    header.extend_from_slice(&provenance.input_xxh3.to_le_bytes());
-    header.extend_from_slice(&provenance.index.to_le_bytes());
-    header.extend_from_slice(&provenance.count.to_le_bytes());
-    header.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-    header.extend_from_slice(&xxh3_64(payload).to_le_bytes());
+    let mut e = Encoder(Vec::with_capacity(HEADER_LEN));
+    e.0.extend_from_slice(&MAGIC);
+    e.u32(FORMAT_VERSION);
+    e.u32(provenance.kind as u32);
+    e.u64(provenance.model_xxh3);
+    e.u64(provenance.settings_xxh3);
+    e.u64(provenance.input_xxh3);
+    e.u32(provenance.index);
+    e.u32(provenance.count);
+    e.u64(payload.len() as u64);
+    e.u64(xxh3_64(payload));
+    let header = e.0;
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| BuildError::io(parent, e))?;
     }
@@ -126,39 +127,31 @@ pub struct Header {
 }
 
 fn parse_header(path: &Path, bytes: &[u8; HEADER_LEN]) -> Result<Header, BuildError> {
-    let u32_at = |at: usize| {
-        let mut b = [0u8; 4];
-        b.copy_from_slice(&bytes[at..at + 4]);
-        u32::from_le_bytes(b)
-    };
-    let u64_at = |at: usize| {
-        let mut b = [0u8; 8];
-        b.copy_from_slice(&bytes[at..at + 8]);
-        u64::from_le_bytes(b)
-    };
-    if bytes[..8] != MAGIC {
+    let mut d = Decoder::new(path, bytes);
+    if d.array::<8>("the magic bytes")? != MAGIC {
         return Err(corrupt(path, "not an hfmap shard file (wrong magic bytes)"));
     }
-    let version = u32_at(8);
+    let version = d.u32("the format version")?;
     if version != FORMAT_VERSION {
         return Err(corrupt(
             path,
             format!("shard format version {version}, this hfmap reads version {FORMAT_VERSION}"),
         ));
     }
-    let kind = ShardKind::from_u32(u32_at(12))
-        .ok_or_else(|| corrupt(path, format!("unknown shard kind {}", u32_at(12))))?;
+    let kind = d.u32("the shard kind")?;
+    let kind = ShardKind::from_u32(kind)
+        .ok_or_else(|| corrupt(path, format!("unknown shard kind {kind}")))?;
     Ok(Header {
         provenance: Provenance {
             kind,
-            model_xxh3: u64_at(16),
-            settings_xxh3: u64_at(24),
-            input_xxh3: u64_at(32),
-            index: u32_at(40),
-            count: u32_at(44),
+            model_xxh3: d.u64("the model hash")?,
+            settings_xxh3: d.u64("the settings hash")?,
+            input_xxh3: d.u64("the input hash")?,
+            index: d.u32("the shard index")?,
+            count: d.u32("the shard count")?,
         },
-        payload_len: u64_at(48),
-        payload_xxh3: u64_at(56),
+        payload_len: d.u64("the payload length")?,
+        payload_xxh3: d.u64("the payload hash")?,
     })
 }
 

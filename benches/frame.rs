@@ -75,6 +75,7 @@ fn load_extractor(
         height,
         width,
         threads: 1,
+        ..ModelConfig::default()
     };
     let models = ModelSet::load(path, &config, global.map(|g| (g, &config)))?;
     Ok(FeatureExtractor::new(models, DetectorConfig::default())?)

@@ -92,6 +92,7 @@ fn load(path: &Path, width: usize, height: usize) -> Result<Model, support::Fixt
             height,
             width,
             threads: 1,
+            ..ModelConfig::default()
         },
     )?;
     // A mid-gray frame: inference time does not depend on the pixel values.
@@ -212,6 +213,7 @@ fn two_network(group: &mut BenchmarkGroup<'_, WallTime>, global: &Path, name: &s
             height: 240,
             width: 320,
             threads: 1,
+            ..ModelConfig::default()
         };
         let small = ModelSet::load(&local, &local_config, Some((global, &local_config)));
         let (models, global_size) = match small {
@@ -222,6 +224,7 @@ fn two_network(group: &mut BenchmarkGroup<'_, WallTime>, global: &Path, name: &s
                     height: gh,
                     width: gw,
                     threads: 1,
+                    ..ModelConfig::default()
                 };
                 (
                     ModelSet::load(&local, &local_config, Some((global, &config)))?,

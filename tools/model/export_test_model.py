@@ -91,6 +91,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--descriptor-dim", type=int, default=defaults.descriptor_dim)
     parser.add_argument("--clusters", type=int, default=defaults.clusters)
     parser.add_argument(
+        "--separable-heads", action="store_true", help="depthwise-separable 3x3 head convs"
+    )
+    parser.add_argument(
         "--global-dim", type=int, default=1024, help="G (the paper's 4096 is slow to export for CI)"
     )
     parser.add_argument("--opset", type=int, default=hfnet.DEFAULT_OPSET)
@@ -116,6 +119,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             descriptor_dim=args.descriptor_dim,
             clusters=args.clusters,
             global_dim=args.global_dim,
+            separable_heads=args.separable_heads,
         )
         started = time.perf_counter()
         paths, images = quantize.load_calibration_images(

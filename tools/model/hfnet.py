@@ -81,6 +81,10 @@ class HfNetConfig:
     clusters: int = 32
     #: Global descriptor dimension G after the learned projection (4096 in the paper).
     global_dim: int = 4096
+    #: Each local head's 3x3 conv as a depthwise 3x3 + pointwise 1x1 pair (MobileNet's separable
+    #: conv) instead of a full 3x3: 8x fewer multiply-adds in the heads, which are 35 % of the
+    #: network at width 1.0 (BENCHMARKS.md, "Settling the network").
+    separable_heads: bool = False
 
     def validate(self) -> None:
         if not 0.1 <= self.width <= 2.0:
@@ -167,12 +171,19 @@ class MobileNetV2Encoder(nn.Module):
         return local_features, x
 
 
+def head_conv(cin: int, cout: int, separable: bool) -> nn.Module:
+    """A local head's 3x3 conv-BN-ReLU6, full or depthwise-separable (see HfNetConfig)."""
+    if not separable:
+        return ConvBnRelu6(cin, cout, 3)
+    return nn.Sequential(ConvBnRelu6(cin, cin, 3, groups=cin), ConvBnRelu6(cin, cout, 1))
+
+
 class KeypointHead(nn.Module):
     """SuperPoint detector head: 3x3 conv-BN-ReLU6 then 1x1 conv to 64 cells + dustbin (logits)."""
 
-    def __init__(self, cin: int, hidden: int) -> None:
+    def __init__(self, cin: int, hidden: int, separable: bool = False) -> None:
         super().__init__()
-        self.hidden = ConvBnRelu6(cin, hidden, 3)
+        self.hidden = head_conv(cin, hidden, separable)
         self.logits = nn.Conv2d(hidden, LOCAL_STRIDE * LOCAL_STRIDE + 1, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -183,9 +194,9 @@ class KeypointHead(nn.Module):
 class DescriptorHead(nn.Module):
     """Dense local descriptors: 3x3 conv-BN-ReLU6 then a linear 1x1 conv, L2-normalised over D."""
 
-    def __init__(self, cin: int, dim: int) -> None:
+    def __init__(self, cin: int, dim: int, separable: bool = False) -> None:
         super().__init__()
-        self.hidden = ConvBnRelu6(cin, dim, 3)
+        self.hidden = head_conv(cin, dim, separable)
         self.project = nn.Conv2d(dim, dim, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -240,8 +251,12 @@ class HfNet(nn.Module):
         config.validate()
         self.config = config
         self.encoder = MobileNetV2Encoder(config.width)
-        self.keypoint_head = KeypointHead(self.encoder.local_channels, config.detector_hidden)
-        self.descriptor_head = DescriptorHead(self.encoder.local_channels, config.descriptor_dim)
+        self.keypoint_head = KeypointHead(
+            self.encoder.local_channels, config.detector_hidden, config.separable_heads
+        )
+        self.descriptor_head = DescriptorHead(
+            self.encoder.local_channels, config.descriptor_dim, config.separable_heads
+        )
         self.global_head = NetVladHead(
             self.encoder.global_channels, config.clusters, config.global_dim
         )

@@ -7,6 +7,7 @@ They build small HF-Nets (small input, small G) so the whole suite takes seconds
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 import tempfile
@@ -59,6 +60,19 @@ class ArchitectureTests(unittest.TestCase):
         self.assertEqual(list(global_.shape), expected["global_descriptor"])
         np.testing.assert_allclose(local.norm(dim=1).numpy(), 1.0, atol=1e-5)
         np.testing.assert_allclose(global_.norm(dim=1).numpy(), 1.0, atol=1e-5)
+
+    def test_separable_heads_keep_the_contract_and_cost_an_eighth_of_the_full_3x3(self):
+        full = hfnet.HfNet(dataclasses.replace(SMALL, separable_heads=False)).eval()
+        separable = hfnet.HfNet(dataclasses.replace(SMALL, separable_heads=True)).eval()
+        with torch.no_grad():
+            outputs = separable(torch.rand(1, 1, HEIGHT, WIDTH))
+        expected = hfnet.expected_output_shapes(SMALL, HEIGHT, WIDTH)
+        self.assertEqual([list(o.shape) for o in outputs], list(expected.values()))
+        count = lambda m: sum(p.numel() for p in m.keypoint_head.hidden.parameters())
+        cin, hidden = full.encoder.local_channels, SMALL.detector_hidden
+        # A full 3x3 conv has 9 cin x hidden weights; depthwise 3x3 + pointwise 9 cin + cin x hidden.
+        self.assertEqual(count(full), 9 * cin * hidden + 2 * hidden)
+        self.assertEqual(count(separable), 9 * cin + 2 * cin + cin * hidden + 2 * hidden)
 
     def test_netvlad_matches_the_broadcast_residual_definition(self):
         head = hfnet.NetVladHead(cin=16, clusters=4, global_dim=8).eval()

@@ -9,6 +9,7 @@ pub mod arena;
 mod contract;
 mod error;
 mod extractor;
+pub mod fused;
 mod model;
 mod postprocess;
 mod preprocess;

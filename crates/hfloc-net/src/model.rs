@@ -16,6 +16,11 @@ pub struct ModelConfig {
     pub width: usize,
     /// Threads for tract's matrix products; 1 keeps inference on the calling thread.
     pub threads: usize,
+    /// Run depthwise 3x3 convolutions and their ReLU6 as hfloc's fused operator, and (with one
+    /// thread) large MobileNetV2 blocks in bands of rows ([`crate::fused`]), instead of tract's
+    /// generic operators on whole tensors. On by default; off measures and tests against
+    /// tract's own.
+    pub fuse_depthwise: bool,
 }
 
 impl Default for ModelConfig {
@@ -24,6 +29,7 @@ impl Default for ModelConfig {
             height: 480,
             width: 640,
             threads: 1,
+            fuse_depthwise: true,
         }
     }
 }
@@ -151,6 +157,9 @@ impl Model {
         let mut model = tract_onnx::onnx()
             .model_for_read(&mut bytes.as_slice())
             .map_err(load_err)?;
+        // The file's bytes are parsed: freeing them now keeps them out of the load's peak, which
+        // sets the process's peak resident memory at small input sizes.
+        drop(bytes);
 
         let inputs = model.input_outlets().map_err(load_err)?.to_vec();
         if inputs.len() != 1 {
@@ -186,7 +195,23 @@ impl Model {
                 .set_output_fact(index, InferenceFact::default())
                 .map_err(load_err)?;
         }
-        let typed = model.into_optimized().map_err(load_err)?;
+        let mut typed = model
+            .into_typed()
+            .and_then(TypedModel::into_decluttered)
+            .map_err(load_err)?;
+        if config.fuse_depthwise {
+            let fused = crate::fused::fuse_depthwise(&mut typed).map_err(load_err)?;
+            let banded = if config.threads <= 1 {
+                crate::fused::band_blocks(&mut typed).map_err(load_err)?
+            } else {
+                0
+            };
+            log::debug!(
+                "{}: {fused} depthwise convolutions fused, {banded} blocks banded",
+                path.display()
+            );
+        }
+        let typed = typed.into_optimized().map_err(load_err)?;
 
         let mut outputs = Vec::with_capacity(output_names.len());
         for (index, name) in output_names.into_iter().enumerate() {
@@ -292,40 +317,55 @@ pub struct NodeProfile {
 
 impl Model {
     /// Runs the model `runs` times on the current input, timing every node of tract's plan:
-    /// the per-operator profile of `tract --profile`, on any device the binary runs on.
+    /// the per-operator profile of `tract --profile`, on any device the binary runs on. The
+    /// runs allocate as [`Self::run`] does (in the frame arena where one is reserved), so a
+    /// node's time includes what its memory costs in a real frame.
     pub fn profile(&mut self, runs: usize) -> Result<Vec<NodeProfile>, NetError> {
         let err = |e: TractError| NetError::Inference {
             path: self.path.clone(),
             message: format!("{e:#}"),
         };
-        let mut nodes: Vec<Option<NodeProfile>> = Vec::new();
+        // Every entry exists before the runs, so the timing closure allocates nothing.
+        let mut nodes: Vec<(NodeProfile, bool)> = self
+            .state
+            .model()
+            .nodes()
+            .iter()
+            .map(|node| {
+                let entry = NodeProfile {
+                    name: node.name.clone(),
+                    op: node.op().name().to_string(),
+                    best_ms: f64::INFINITY,
+                    macs: 0,
+                };
+                (entry, false)
+            })
+            .collect();
         for _ in 0..runs.max(1) {
             let input = self.input.clone().into_tvalue();
-            self.state
-                .run_plan_with_eval(tvec!(input), |ctx, state, node, inputs| {
+            let state = &mut self.state;
+            crate::arena::scope(|| {
+                state.run_plan_with_eval(tvec!(input), |ctx, state, node, inputs| {
                     let start = Instant::now();
                     let outputs = tract_onnx::tract_core::plan::eval(ctx, state, node, inputs);
                     let ms = start.elapsed().as_secs_f64() * 1e3;
-                    if nodes.len() <= node.id {
-                        nodes.resize(node.id + 1, None);
+                    if let Some((entry, ran)) = nodes.get_mut(node.id) {
+                        entry.best_ms = entry.best_ms.min(ms);
+                        *ran = true;
                     }
-                    let entry = nodes[node.id].get_or_insert_with(|| NodeProfile {
-                        name: node.name.clone(),
-                        op: node.op().name().to_string(),
-                        best_ms: f64::INFINITY,
-                        macs: 0,
-                    });
-                    entry.best_ms = entry.best_ms.min(ms);
                     outputs
                 })
-                .map_err(err)?;
+            })
+            .map_err(err)?;
             #[cfg(target_arch = "x86_64")]
             clear_upper_vector_state();
         }
         let model = self.state.model();
         let mut profile = Vec::with_capacity(nodes.len());
-        for (id, entry) in nodes.into_iter().enumerate() {
-            let Some(mut entry) = entry else { continue };
+        for (id, (mut entry, ran)) in nodes.into_iter().enumerate() {
+            if !ran {
+                continue;
+            }
             let costs = model
                 .node_input_facts(id)
                 .and_then(|inputs| model.node(id).op.cost(&inputs));

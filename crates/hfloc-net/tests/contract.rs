@@ -31,6 +31,7 @@ fn load_error(dir: &Path, name: &str) -> String {
         height: 64,
         width: 96,
         threads: 1,
+        ..ModelConfig::default()
     };
     let path = dir.join(format!("{name}.onnx"));
     let err = Model::load(&path, &config).unwrap_err();
@@ -86,6 +87,7 @@ fn input_sizes_not_divisible_by_eight_are_refused() {
             height: 100,
             width: 64,
             threads: 1,
+            ..ModelConfig::default()
         },
     )
     .unwrap_err();

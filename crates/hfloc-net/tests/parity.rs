@@ -80,15 +80,18 @@ fn max_probability_difference(a: &[f32], b: &[f32]) -> f32 {
 
 /// `path` loaded at `height x width` (one thread), fountain-P11's first image in its input.
 fn model_fed_the_fountain_image(path: &Path, height: usize, width: usize) -> Model {
-    let mut model = Model::load(
-        path,
-        &ModelConfig {
-            height,
-            width,
-            threads: 1,
-        },
-    )
-    .unwrap();
+    let config = ModelConfig {
+        height,
+        width,
+        threads: 1,
+        ..ModelConfig::default()
+    };
+    model_with_config_fed_the_fountain_image(path, &config)
+}
+
+fn model_with_config_fed_the_fountain_image(path: &Path, config: &ModelConfig) -> Model {
+    let (height, width) = (config.height, config.width);
+    let mut model = Model::load(path, config).unwrap();
     let image = load_gray(&root().join("maps/fountain-P11/images/0000.jpg")).unwrap();
     let mut resampler = Resampler::new(image.width, image.height, width, height);
     model
@@ -227,6 +230,7 @@ fn loading_a_model_keeps_tracts_amx_int8_kernel_out_of_the_pool() {
             height: 64,
             width: 64,
             threads: 1,
+            ..ModelConfig::default()
         },
     )
     .unwrap();
@@ -268,4 +272,63 @@ fn operator_profile_times_every_convolution_and_counts_its_multiply_adds() {
             .iter()
             .any(|n| n.op.contains("MatMul") && n.macs > 0)
     );
+}
+
+/// `path` at `height x width`, fed the fountain image, with hfloc's fused depthwise operator on
+/// or off: the outputs, and how many nodes of the plan are each depthwise operator.
+fn run_with_fusion(
+    path: &Path,
+    height: usize,
+    width: usize,
+    fuse: bool,
+) -> (Vec<Vec<f32>>, usize, usize) {
+    let config = ModelConfig {
+        height,
+        width,
+        threads: 1,
+        fuse_depthwise: fuse,
+    };
+    let mut model = model_with_config_fed_the_fountain_image(path, &config);
+    let outputs = model.run().unwrap();
+    let values = (0..outputs.0.len())
+        .map(|i| outputs.slice(i).unwrap().to_vec())
+        .collect();
+    drop(outputs);
+    let profile = model.profile(1).unwrap();
+    let count = |op: &str| profile.iter().filter(|n| n.op == op).count();
+    (values, count("hfloc.Depthwise3x3"), count("DepthWiseConv"))
+}
+
+/// The shipped student (fp32, and the int8 file whose depthwise convolutions stay f32) runs
+/// every depthwise convolution through the fused operator, and its outputs are tract's own to
+/// float rounding. fp32 also computes its large blocks in bands of rows (a fused node per band);
+/// int8's blocks expand through quantised products, which stay whole.
+#[test]
+fn fused_depthwise_replaces_every_float_depthwise_convolution_and_keeps_the_outputs() {
+    for (file, height, width, banded) in [
+        ("hfnet-fp32.onnx", 240, 320, true),
+        ("hfnet-int8.onnx", 128, 160, false),
+    ] {
+        let path = root().join("models").join(file);
+        let (fused, ours, tracts) = run_with_fusion(&path, height, width, true);
+        let (reference, none, all) = run_with_fusion(&path, height, width, false);
+        let expected = if banded { ours > 17 } else { ours == 17 };
+        assert!(
+            expected && tracts == 0,
+            "{file}: {ours} fused / {tracts} tract depthwise nodes"
+        );
+        assert_eq!((none, all), (0, 17), "{file}: with fusion off");
+        for (got, want) in fused.iter().zip(&reference) {
+            let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let worst = got
+                .iter()
+                .zip(want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(
+                worst <= 1e-4 * scale.max(1.0),
+                "{file}: off by {worst} (scale {scale})"
+            );
+        }
+    }
 }

@@ -75,6 +75,7 @@ impl ExtractorSettings {
             width,
             height,
             threads: 1,
+            ..ModelConfig::default()
         };
         Self {
             model,

@@ -46,6 +46,7 @@ fn extractor() -> FeatureExtractor {
         height,
         width,
         threads: 1,
+        ..ModelConfig::default()
     };
     let models = ModelSet::load(&model, &config, None).unwrap();
     FeatureExtractor::new(models, DetectorConfig::default()).unwrap()

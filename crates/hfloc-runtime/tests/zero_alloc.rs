@@ -133,6 +133,7 @@ fn localize_after_warm_up_makes_no_system_allocations() {
             height,
             width,
             threads: 1,
+            ..ModelConfig::default()
         },
         None,
     )

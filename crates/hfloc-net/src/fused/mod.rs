@@ -1,0 +1,624 @@
+//! hfloc's own operator in tract's graph, and the graph rewrites that use it.
+//!
+//! tract 0.23 runs a depthwise convolution through a generic zone walker (2.5-4.6 GMAC/s on
+//! the student, BENCHMARKS.md) and the ReLU6 after it as a second pass over the tensor, and it
+//! computes every tensor for the whole image before the next node reads it. Two rewrites of the
+//! decluttered graph, before tract optimises it:
+//!
+//! - [`fuse_depthwise`]: each `Conv` with one group per channel, a 3x3 kernel, one pixel of
+//!   padding and stride 1 or 2, with the `Max`/`Min` pair after it, becomes one [`Depthwise3x3`]
+//!   node that convolves, adds the bias and clamps in one pass, with a vector kernel per
+//!   architecture ([`kernel`]), in whichever layout tract's decluttering chose (channel-first on
+//!   x86, channel-last on aarch64).
+//! - [`band_blocks`]: each MobileNetV2 block whose expanded activations are large is computed
+//!   in bands of rows, so those activations exist a band at a time and stay in cache between
+//!   the expansion and the depthwise convolution.
+
+pub mod kernel;
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::array::{Slice, TypedConcat};
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat, PaddingSpec, PoolSpec};
+use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::ops::nn::DataFormat;
+use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
+
+use kernel::{Clamp, Geometry, Kernel};
+
+/// The fused operator. Inputs: the activations, channel-first (`[C, H, W]`, tract's layout on
+/// x86) or channel-last (`[H, W, C]`, its layout on aarch64), either with a leading batch axis
+/// of 1; the weights, `[C, 1, 3, 3]` channel-first or tap-major `[3, 3, C]` channel-last (so
+/// each tap's channels are one vector load); the bias `[C]`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct Depthwise3x3 {
+    geometry: Geometry,
+    /// `Clamp` bounds as bits, so the op is `Eq + Hash` as tract requires.
+    clamp_bits: (u32, u32),
+    /// Whether the activations carry the leading batch axis of 1.
+    batch_axis: bool,
+    channel_last: bool,
+}
+
+impl Depthwise3x3 {
+    fn clamp(&self) -> Clamp {
+        Clamp {
+            lo: f32::from_bits(self.clamp_bits.0),
+            hi: f32::from_bits(self.clamp_bits.1),
+        }
+    }
+
+    fn output_shape(&self) -> TVec<usize> {
+        let g = &self.geometry;
+        let mut shape: TVec<usize> = if self.channel_last {
+            tvec![g.out_h, g.out_w(), g.channels]
+        } else {
+            tvec![g.channels, g.out_h, g.out_w()]
+        };
+        if self.batch_axis {
+            shape.insert(0, 1);
+        }
+        shape
+    }
+}
+
+impl Op for Depthwise3x3 {
+    fn name(&self) -> StaticName {
+        "hfloc.Depthwise3x3".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let c = self.clamp();
+        Ok(vec![format!(
+            "{:?}, {}, clamp [{}, {}], kernel {:?}",
+            self.geometry,
+            if self.channel_last {
+                "channel-last"
+            } else {
+                "channel-first"
+            },
+            c.lo,
+            c.hi,
+            Kernel::best()
+        )])
+    }
+
+    fn validation(&self) -> Validation {
+        Validation::Rounding
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for Depthwise3x3 {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let (input, weights, bias) = args_3!(inputs);
+        let g = self.geometry;
+        let (input, weights, bias) = (
+            input.try_as_plain_ram()?.as_slice::<f32>()?,
+            weights.try_as_plain_ram()?.as_slice::<f32>()?,
+            bias.try_as_plain_ram()?.as_slice::<f32>()?,
+        );
+        ensure!(
+            input.len() == g.channels * g.in_plane()
+                && weights.len() == g.channels * 9
+                && bias.len() == g.channels,
+            "hfloc.Depthwise3x3 {g:?}: inputs of {} / {} / {} values",
+            input.len(),
+            weights.len(),
+            bias.len()
+        );
+        // SAFETY: every element is written below (each plane wholly, by one chunk).
+        let mut output = unsafe { Tensor::uninitialized::<f32>(&self.output_shape())? };
+        let out_plane = g.out_plane();
+        if out_plane > 0 {
+            let kernel = Kernel::best();
+            let clamp = self.clamp();
+            let mut view = output.try_as_plain_ram_mut()?;
+            let out = view.as_slice_mut::<f32>()?;
+            let work = out.len() * 9;
+            if self.channel_last {
+                let row = g.out_w() * g.channels;
+                tract_linalg::multithread::par_chunks_mut(out, row, work, |first, rows| {
+                    kernel.run_channel_last(&g, first, input, weights, bias, clamp, rows);
+                    Ok(())
+                })?;
+                return Ok(tvec!(output.into_tvalue()));
+            }
+            tract_linalg::multithread::par_chunks_mut(out, out_plane, work, |first, planes| {
+                let count = planes.len() / out_plane;
+                let start = first * g.in_plane();
+                kernel.run(
+                    &g,
+                    first,
+                    &input[start..start + count * g.in_plane()],
+                    weights,
+                    bias,
+                    clamp,
+                    planes,
+                );
+                Ok(())
+            })?;
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+}
+
+impl TypedOp for Depthwise3x3 {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 3 && inputs[0].datum_type == f32::datum_type());
+        Ok(tvec!(f32::fact(self.output_shape())))
+    }
+
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        let g = &self.geometry;
+        Ok(tvec!((
+            Cost::FMA(f32::datum_type()),
+            (g.channels * g.out_plane() * 9).to_dim()
+        )))
+    }
+
+    as_op!();
+}
+
+/// The constant scalar on the other input of a binary node, if it is one.
+fn constant_operand(model: &TypedModel, node: &TypedNode, from: OutletId) -> Option<f32> {
+    let other = node.inputs.iter().find(|i| **i != from)?;
+    let konst = model.outlet_fact(*other).ok()?.konst.clone()?;
+    if konst.len() != 1 || konst.datum_type() != f32::datum_type() {
+        return None;
+    }
+    konst
+        .try_as_plain_ram()
+        .ok()?
+        .as_slice::<f32>()
+        .ok()?
+        .first()
+        .copied()
+}
+
+/// The single consumer of `outlet`, when it is a `Max` or `Min` against a constant and the
+/// outlet feeds nothing else (no model output either).
+fn single_clamp_successor<'m>(
+    model: &'m TypedModel,
+    outlet: OutletId,
+    op_name: &str,
+) -> Option<(&'m TypedNode, f32)> {
+    let successors = &model.outlet_successors(outlet);
+    if successors.len() != 1 || model.output_outlets().ok()?.contains(&outlet) {
+        return None;
+    }
+    let node = model.node(successors[0].node);
+    let bin = node.op_as::<TypedBinOp>()?;
+    if bin.0.name() != op_name {
+        return None;
+    }
+    Some((node, constant_operand(model, node, outlet)?))
+}
+
+/// The stride (1 or 2) of a 3x3 undilated window padded by one pixel on every side: the
+/// convolutions the kernels and the bands cover.
+fn padded_3x3_stride(spec: &PoolSpec) -> Option<usize> {
+    let padded_by_one =
+        matches!(&spec.padding, PaddingSpec::Explicit(b, a) if b[..] == [1, 1] && a[..] == [1, 1]);
+    let undilated = spec
+        .dilations
+        .as_ref()
+        .is_none_or(|d| d.iter().all(|d| *d == 1));
+    if spec.kernel_shape[..] != [3, 3] || !padded_by_one || !undilated {
+        return None;
+    }
+    match spec.strides.as_deref() {
+        None | Some([1, 1]) => Some(1),
+        Some([2, 2]) => Some(2),
+        _ => None,
+    }
+}
+
+/// A depthwise 3x3 convolution this kernel covers, read off a `Conv` node.
+struct Candidate {
+    geometry: Geometry,
+    batch_axis: bool,
+    channel_last: bool,
+    /// The `[C, 1, 3, 3]` weights.
+    weights: Arc<Tensor>,
+}
+
+/// The [`Candidate`] a `Conv` node is, if it is one.
+fn depthwise_candidate(model: &TypedModel, node: &TypedNode) -> Option<Candidate> {
+    let conv = node.op_as::<Conv>()?;
+    let channels = conv.pool_spec.input_channels;
+    let stride = padded_3x3_stride(&conv.pool_spec)?;
+    if conv.q_params.is_some()
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || conv.group != channels
+        || conv.pool_spec.output_channels != channels
+        || node.inputs.len() != 3
+    {
+        return None;
+    }
+    let data_format = &conv.pool_spec.data_format;
+    let (batch_axis, channel_last) = match data_format {
+        DataFormat::NCHW => (true, false),
+        DataFormat::CHW => (false, false),
+        DataFormat::NHWC => (true, true),
+        DataFormat::HWC => (false, true),
+    };
+    let input = model.outlet_fact(node.inputs[0]).ok()?;
+    if input.datum_type != f32::datum_type() {
+        return None;
+    }
+    let shape = input.shape.as_concrete()?;
+    let (c, h, w) = match (batch_axis, channel_last, shape) {
+        (true, false, [1, c, h, w]) | (false, false, [c, h, w]) => (*c, *h, *w),
+        (true, true, [1, h, w, c]) | (false, true, [h, w, c]) => (*c, *h, *w),
+        _ => return None,
+    };
+    let weights = model.outlet_fact(node.inputs[1]).ok()?.konst.clone()?;
+    let bias = model.outlet_fact(node.inputs[2]).ok()?.konst.clone()?;
+    let f32_const = |t: &Tensor, len: usize| t.datum_type() == f32::datum_type() && t.len() == len;
+    if c != channels || h == 0 || w == 0 || !f32_const(&weights, c * 9) || !f32_const(&bias, c) {
+        return None;
+    }
+    Some(Candidate {
+        geometry: Geometry::padded(c, h, w, stride),
+        batch_axis,
+        channel_last,
+        weights,
+    })
+}
+
+/// `[C, 1, 3, 3]` weights as `[3, 3, C]`: tap-major, for the channel-last kernel.
+fn tap_major(weights: &Tensor, channels: usize) -> TractResult<Tensor> {
+    let w = weights.try_as_plain_ram()?.as_slice::<f32>()?;
+    let taps: Vec<f32> = (0..9 * channels)
+        .map(|i| w[(i % channels) * 9 + i / channels])
+        .collect();
+    Tensor::from_shape(&[3, 3, channels], &taps)
+}
+
+/// Replaces every depthwise 3x3 convolution of `model` (decluttered, not yet optimised) and the
+/// clamp after it by one [`Depthwise3x3`]; returns how many it replaced.
+pub fn fuse_depthwise(model: &mut TypedModel) -> TractResult<usize> {
+    let mut fused = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(candidate) = depthwise_candidate(model, node) else {
+            continue;
+        };
+        let (name, inputs) = (node.name.clone(), node.inputs.clone());
+        let mut clamp = Clamp::NONE;
+        let mut last = OutletId::new(id, 0);
+        let mut absorbed = Vec::new();
+        if let Some((max, lo)) = single_clamp_successor(model, last, "Max") {
+            clamp.lo = lo;
+            last = OutletId::new(max.id, 0);
+            absorbed.push(max.name.clone());
+            if let Some((min, hi)) = single_clamp_successor(model, last, "Min") {
+                clamp.hi = hi;
+                last = OutletId::new(min.id, 0);
+                absorbed.push(min.name.clone());
+            }
+        }
+        if clamp.lo > clamp.hi || clamp.lo.is_nan() || clamp.hi.is_nan() {
+            continue;
+        }
+        let op = Depthwise3x3 {
+            geometry: candidate.geometry,
+            clamp_bits: (clamp.lo.to_bits(), clamp.hi.to_bits()),
+            batch_axis: candidate.batch_axis,
+            channel_last: candidate.channel_last,
+        };
+        let mut patch = TypedModelPatch::new(format!("fuse {name} with {absorbed:?}"));
+        let mut taps = patch.taps(model, &inputs)?;
+        if candidate.channel_last {
+            let weights = tap_major(&candidate.weights, candidate.geometry.channels)?;
+            taps[1] = patch.add_const(format!("{name}.taps_hwc"), weights)?;
+        }
+        let out = patch.wire_node(format!("{name}.hfloc_depthwise"), op, &taps)?;
+        patch.shunt_outside(model, last, out[0])?;
+        patch.apply(model)?;
+        fused += 1;
+    }
+    Ok(fused)
+}
+
+/// Bands of at most this many bytes of a block's expanded activations are computed at a time:
+/// small enough to stay in a core's L2 cache, where the depthwise convolution then reads them.
+pub const BAND_BYTES: usize = 1 << 20;
+
+/// Blocks whose expanded activations are smaller than this stay whole.
+const BANDED_ABOVE_BYTES: usize = 2 << 20;
+
+/// A node that maps each row of its one data input to the same row of its output: a 1x1
+/// convolution (`EinSum` against constant 2-D weights) or a binary op against a constant that
+/// is broadcast along the rows (a bias, a clamp bound). Returns its data input.
+fn row_local_data_input(model: &TypedModel, node: &TypedNode, h_axis: usize) -> Option<OutletId> {
+    let konst = |o: &OutletId| model.outlet_fact(*o).ok().and_then(|f| f.konst.clone());
+    let data: Vec<&OutletId> = node.inputs.iter().filter(|o| konst(o).is_none()).collect();
+    let [data] = data[..] else { return None };
+    let consts = node.inputs.iter().filter_map(konst);
+    if let Some(einsum) = node.op_as::<EinSum>() {
+        // A 1x1 convolution: the rows pass straight through, the weights have no row axis.
+        let slot = node.inputs.iter().position(|i| i == data)?;
+        let rows = einsum.axes.axis((InOut::In(slot), h_axis)).ok()?;
+        let through = rows.outputs.first().is_some_and(|o| o.len() == 1)
+            && rows
+                .inputs
+                .iter()
+                .enumerate()
+                .all(|(i, a)| i == slot || a.is_empty());
+        let weights_2d = consts.into_iter().all(|k| k.rank() == 2);
+        return (through && weights_2d && node.inputs.len() == 2).then_some(*data);
+    }
+    if node.op_is::<TypedBinOp>() {
+        let rank = model.outlet_fact(*data).ok()?.rank();
+        let broadcast_along_rows = consts.into_iter().all(|k| {
+            // Constants align to the data's trailing axes.
+            let axis = (h_axis + k.rank()).checked_sub(rank);
+            axis.is_none_or(|a| k.shape()[a] == 1)
+        });
+        return broadcast_along_rows.then_some(*data);
+    }
+    None
+}
+
+/// The single successor of `outlet` if it is row-local and `outlet` feeds nothing else.
+fn single_row_local_successor(
+    model: &TypedModel,
+    outlet: OutletId,
+    h_axis: usize,
+) -> Option<usize> {
+    let successors = model.outlet_successors(outlet);
+    if successors.len() != 1 || model.output_outlets().ok()?.contains(&outlet) {
+        return None;
+    }
+    let node = model.node(successors[0].node);
+    (row_local_data_input(model, node, h_axis) == Some(outlet)).then_some(node.id)
+}
+
+/// One MobileNetV2 block around a fused depthwise node: the row-local nodes that expand its
+/// input (1x1 conv, bias, clamp), the depthwise node, and the row-local nodes that project
+/// its output.
+struct Block {
+    /// Data input of the first expanding node (of `strided` where there is one).
+    input: OutletId,
+    /// A full 3x3 convolution before the expansion (the network's stem), banded with its own
+    /// halo of input rows.
+    strided: Option<StridedConv>,
+    expand: Vec<usize>,
+    depthwise: usize,
+    project: Vec<usize>,
+    /// The row axis of the block's output.
+    out_h_axis: usize,
+}
+
+fn block_around(model: &TypedModel, depthwise: usize, h_axis: usize) -> Option<Block> {
+    let mut expand = Vec::new();
+    let mut input = model.node(depthwise).inputs[0];
+    loop {
+        let producer = model.node(input.node);
+        let single_use = model.outlet_successors(input).len() == 1
+            && !model.output_outlets().ok()?.contains(&input);
+        let same_rank = |o: OutletId| model.outlet_fact(o).map(|f| f.rank()).ok();
+        match row_local_data_input(model, producer, h_axis) {
+            Some(data) if single_use && same_rank(data) == same_rank(input) => {
+                expand.insert(0, producer.id);
+                input = data;
+                // The expansion starts at its 1x1 convolution; what feeds it is the previous
+                // block's.
+                if producer.op_is::<EinSum>() {
+                    break;
+                }
+            }
+            _ => break,
+        }
+    }
+    let mut strided = None;
+    if !expand.iter().any(|id| model.node(*id).op_is::<EinSum>()) {
+        let conv = strided_conv(model, input, h_axis)?;
+        input = model.node(conv.node).inputs[0];
+        strided = Some(conv);
+    }
+    let mut project = Vec::new();
+    let mut last = OutletId::new(depthwise, 0);
+    // The projection may drop the batch axis (`NIHW,OI->OHW`): the row axis moves with it.
+    let mut out_h_axis = h_axis;
+    while let Some(next) = single_row_local_successor(model, last, out_h_axis) {
+        let next_out = OutletId::new(next, 0);
+        // The next block's expansion is row-local too: the projection ends before a second
+        // 1x1 convolution.
+        let second_conv = model.node(next).op_is::<EinSum>()
+            && project.iter().any(|id| model.node(*id).op_is::<EinSum>());
+        let (from, to) = (
+            model.outlet_fact(last).ok()?,
+            model.outlet_fact(next_out).ok()?,
+        );
+        let (from, to) = (from.shape.as_concrete()?, to.shape.as_concrete()?);
+        let axis = if to.len() == from.len() {
+            out_h_axis
+        } else if to.len() + 1 == from.len() && from[0] == 1 && out_h_axis > 0 {
+            out_h_axis - 1
+        } else {
+            break;
+        };
+        if second_conv || to.get(axis) != from.get(out_h_axis) {
+            break;
+        }
+        project.push(next);
+        out_h_axis = axis;
+        last = next_out;
+    }
+    Some(Block {
+        input,
+        strided,
+        expand,
+        depthwise,
+        project,
+        out_h_axis,
+    })
+}
+
+/// A full (one-group) 3x3 convolution padded by one on every side, whose rows a band
+/// recomputes from the rows of its input it covers.
+struct StridedConv {
+    node: usize,
+    stride: usize,
+    in_h: usize,
+}
+
+/// The convolution producing `outlet`, if it is a [`StridedConv`] that feeds nothing else.
+fn strided_conv(model: &TypedModel, outlet: OutletId, h_axis: usize) -> Option<StridedConv> {
+    let node = model.node(outlet.node);
+    let conv = node.op_as::<Conv>()?;
+    let stride = padded_3x3_stride(&conv.pool_spec)?;
+    let plain = conv.group == 1
+        && conv.q_params.is_none()
+        && model.outlet_successors(outlet).len() == 1
+        && node.inputs[1..]
+            .iter()
+            .all(|i| model.outlet_fact(*i).is_ok_and(|f| f.konst.is_some()));
+    let input = model.outlet_fact(node.inputs[0]).ok()?;
+    let output = model.outlet_fact(outlet).ok()?;
+    // The same data layout on both sides, so the band's row axis is the same axis.
+    if !plain || input.rank() != output.rank() {
+        return None;
+    }
+    let in_h = input.shape.as_concrete()?.get(h_axis).copied()?;
+    Some(StridedConv {
+        node: node.id,
+        stride,
+        in_h,
+    })
+}
+
+/// Computes each large MobileNetV2 block (1x1 expansion, fused depthwise, 1x1 projection) in
+/// bands of rows, so that the expanded activations, six times the block's input, never exist
+/// for the whole image at once: the largest tensor of the student at 640x480 is layer 2's
+/// expansion, 29.5 MB, and the depthwise convolution reading it from memory ran at a fraction
+/// of its speed from cache. Each band slices the rows it needs (one more above and below for
+/// the 3x3 kernel, recomputed by both neighbours) and the bands' projected outputs are
+/// concatenated. Returns how many blocks it banded.
+///
+/// For one inference thread: a band's products are too small for tract to share between
+/// threads, so with two threads the banded student ran 8-15 % slower than whole tensors
+/// (BENCHMARKS.md), and [`crate::Model::load`] leaves several-thread models unbanded.
+pub fn band_blocks(model: &mut TypedModel) -> TractResult<usize> {
+    let mut banded = 0;
+    for id in model.eval_order()? {
+        let Some(op) = model.node(id).op_as::<Depthwise3x3>().cloned() else {
+            continue;
+        };
+        let h_axis = usize::from(op.batch_axis) + usize::from(!op.channel_last);
+        let Some(block) = block_around(model, id, h_axis) else {
+            continue;
+        };
+        let g = op.geometry;
+        let expanded_row = g.channels * g.in_w * 4;
+        if expanded_row * g.in_h <= BANDED_ABOVE_BYTES {
+            continue;
+        }
+        let rows_per_band = (BAND_BYTES / (expanded_row * g.stride)).max(1);
+        let name = model.node(id).name.clone();
+        let last = OutletId::new(*block.project.last().unwrap_or(&block.depthwise), 0);
+        let mut patch = TypedModelPatch::new(format!("band {name}"));
+        let input = patch.tap_model(model, block.input)?;
+        let mut bands = TVec::new();
+        let mut a = 0;
+        while a < g.out_h {
+            let b = (a + rows_per_band).min(g.out_h);
+            let (first, end, pad_top) = kernel::band_rows(g.stride, g.in_h, a, b);
+            let tag = format!("{name}.band{a}");
+            let mut wire = match &block.strided {
+                None => patch.wire_node(
+                    format!("{tag}.rows"),
+                    Slice::new(h_axis, first, end),
+                    &[input],
+                )?[0],
+                Some(conv) => {
+                    // Rows [first, end) of the convolution's output, from its own input rows.
+                    let (conv_first, conv_end, conv_top) =
+                        kernel::band_rows(conv.stride, conv.in_h, first, end);
+                    let bottom = (conv.stride * (end - 1) + 2).saturating_sub(conv.in_h);
+                    let node = model.node(conv.node);
+                    let mut op = node
+                        .op_as::<Conv>()
+                        .cloned()
+                        .ok_or_else(|| format_err!("{} is no longer a Conv", node.name))?;
+                    op.pool_spec.padding =
+                        PaddingSpec::Explicit(tvec![conv_top, 1], tvec![bottom, 1]);
+                    let rows = patch.wire_node(
+                        format!("{tag}.rows"),
+                        Slice::new(h_axis, conv_first, conv_end),
+                        &[input],
+                    )?[0];
+                    let consts = patch.taps(model, &node.inputs[1..])?;
+                    let mut inputs = tvec![rows];
+                    inputs.extend(consts);
+                    patch.wire_node(format!("{tag}.conv"), op, &inputs)?[0]
+                }
+            };
+            for node_id in &block.expand {
+                wire = rewire_row_local(&mut patch, model, *node_id, wire, &tag)?;
+            }
+            let band_op = Depthwise3x3 {
+                geometry: Geometry {
+                    in_h: end - first,
+                    pad_top,
+                    out_h: b - a,
+                    ..g
+                },
+                ..op.clone()
+            };
+            let node = model.node(id);
+            let weights = patch.taps(model, &node.inputs[1..])?;
+            wire = patch.wire_node(
+                format!("{tag}.depthwise"),
+                band_op,
+                &[wire, weights[0], weights[1]],
+            )?[0];
+            for node_id in &block.project {
+                wire = rewire_row_local(&mut patch, model, *node_id, wire, &tag)?;
+            }
+            bands.push(wire);
+            a = b;
+        }
+        let out = patch.wire_node(
+            format!("{name}.bands"),
+            TypedConcat {
+                axis: block.out_h_axis,
+            },
+            &bands,
+        )?;
+        patch.shunt_outside(model, last, out[0])?;
+        patch.apply(model)?;
+        banded += 1;
+    }
+    Ok(banded)
+}
+
+/// Wires a copy of row-local node `node_id` into `patch`, its data input replaced by `data`
+/// and its constants tapped from `model`.
+fn rewire_row_local(
+    patch: &mut TypedModelPatch,
+    model: &TypedModel,
+    node_id: usize,
+    data: OutletId,
+    tag: &str,
+) -> TractResult<OutletId> {
+    let node = model.node(node_id);
+    let mut inputs = TVec::new();
+    for input in &node.inputs {
+        let is_const = model.outlet_fact(*input)?.konst.is_some();
+        inputs.push(if is_const {
+            patch.tap_model(model, *input)?
+        } else {
+            data
+        });
+    }
+    let short = node.name.rsplit('/').next().unwrap_or(&node.name);
+    Ok(patch.wire_node(format!("{tag}.{short}.{node_id}"), node.op.clone(), &inputs)?[0])
+}

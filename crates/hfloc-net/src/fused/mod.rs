@@ -16,6 +16,8 @@
 
 pub mod kernel;
 
+use std::collections::HashMap;
+
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::{Slice, TypedConcat};
@@ -180,18 +182,23 @@ fn constant_operand(model: &TypedModel, node: &TypedNode, from: OutletId) -> Opt
         .copied()
 }
 
-/// The single consumer of `outlet`, when it is a `Max` or `Min` against a constant and the
-/// outlet feeds nothing else (no model output either).
+/// The node that alone reads `outlet`, when `outlet` feeds nothing else (no model output
+/// either): a node a rewrite may absorb or copy.
+fn sole_consumer(model: &TypedModel, outlet: OutletId) -> Option<&TypedNode> {
+    let successors = model.outlet_successors(outlet);
+    if successors.len() != 1 || model.output_outlets().ok()?.contains(&outlet) {
+        return None;
+    }
+    Some(model.node(successors[0].node))
+}
+
+/// The sole consumer of `outlet`, when it is a `Max` or `Min` against a constant.
 fn single_clamp_successor<'m>(
     model: &'m TypedModel,
     outlet: OutletId,
     op_name: &str,
 ) -> Option<(&'m TypedNode, f32)> {
-    let successors = &model.outlet_successors(outlet);
-    if successors.len() != 1 || model.output_outlets().ok()?.contains(&outlet) {
-        return None;
-    }
-    let node = model.node(successors[0].node);
+    let node = sole_consumer(model, outlet)?;
     let bin = node.op_as::<TypedBinOp>()?;
     if bin.0.name() != op_name {
         return None;
@@ -372,11 +379,7 @@ fn single_row_local_successor(
     outlet: OutletId,
     h_axis: usize,
 ) -> Option<usize> {
-    let successors = model.outlet_successors(outlet);
-    if successors.len() != 1 || model.output_outlets().ok()?.contains(&outlet) {
-        return None;
-    }
-    let node = model.node(successors[0].node);
+    let node = sole_consumer(model, outlet)?;
     (row_local_data_input(model, node, h_axis) == Some(outlet)).then_some(node.id)
 }
 
@@ -401,8 +404,7 @@ fn block_around(model: &TypedModel, depthwise: usize, h_axis: usize) -> Option<B
     let mut input = model.node(depthwise).inputs[0];
     loop {
         let producer = model.node(input.node);
-        let single_use = model.outlet_successors(input).len() == 1
-            && !model.output_outlets().ok()?.contains(&input);
+        let single_use = sole_consumer(model, input).is_some();
         let same_rank = |o: OutletId| model.outlet_fact(o).map(|f| f.rank()).ok();
         match row_local_data_input(model, producer, h_axis) {
             Some(data) if single_use && same_rank(data) == same_rank(input) => {
@@ -477,7 +479,7 @@ fn strided_conv(model: &TypedModel, outlet: OutletId, h_axis: usize) -> Option<S
     let stride = padded_3x3_stride(&conv.pool_spec)?;
     let plain = conv.group == 1
         && conv.q_params.is_none()
-        && model.outlet_successors(outlet).len() == 1
+        && sole_consumer(model, outlet).is_some()
         && node.inputs[1..]
             .iter()
             .all(|i| model.outlet_fact(*i).is_ok_and(|f| f.konst.is_some()));
@@ -526,6 +528,8 @@ pub fn band_blocks(model: &mut TypedModel) -> TractResult<usize> {
         let last = OutletId::new(*block.project.last().unwrap_or(&block.depthwise), 0);
         let mut patch = TypedModelPatch::new(format!("band {name}"));
         let input = patch.tap_model(model, block.input)?;
+        // Every band reads the same constants: tap each once.
+        let mut taps = HashMap::new();
         let mut bands = TVec::new();
         let mut a = 0;
         while a < g.out_h {
@@ -555,14 +559,15 @@ pub fn band_blocks(model: &mut TypedModel) -> TractResult<usize> {
                         Slice::new(h_axis, conv_first, conv_end),
                         &[input],
                     )?[0];
-                    let consts = patch.taps(model, &node.inputs[1..])?;
                     let mut inputs = tvec![rows];
-                    inputs.extend(consts);
+                    for konst in &node.inputs[1..] {
+                        inputs.push(tap_once(&mut patch, &mut taps, model, *konst)?);
+                    }
                     patch.wire_node(format!("{tag}.conv"), op, &inputs)?[0]
                 }
             };
             for node_id in &block.expand {
-                wire = rewire_row_local(&mut patch, model, *node_id, wire, &tag)?;
+                wire = rewire_row_local(&mut patch, &mut taps, model, *node_id, wire, &tag)?;
             }
             let band_op = Depthwise3x3 {
                 geometry: Geometry {
@@ -574,14 +579,11 @@ pub fn band_blocks(model: &mut TypedModel) -> TractResult<usize> {
                 ..op.clone()
             };
             let node = model.node(id);
-            let weights = patch.taps(model, &node.inputs[1..])?;
-            wire = patch.wire_node(
-                format!("{tag}.depthwise"),
-                band_op,
-                &[wire, weights[0], weights[1]],
-            )?[0];
+            let weights = tap_once(&mut patch, &mut taps, model, node.inputs[1])?;
+            let bias = tap_once(&mut patch, &mut taps, model, node.inputs[2])?;
+            wire = patch.wire_node(format!("{tag}.depthwise"), band_op, &[wire, weights, bias])?[0];
             for node_id in &block.project {
-                wire = rewire_row_local(&mut patch, model, *node_id, wire, &tag)?;
+                wire = rewire_row_local(&mut patch, &mut taps, model, *node_id, wire, &tag)?;
             }
             bands.push(wire);
             a = b;
@@ -600,10 +602,26 @@ pub fn band_blocks(model: &mut TypedModel) -> TractResult<usize> {
     Ok(banded)
 }
 
+/// `outlet` of `model` as a source of `patch`, tapped on first use.
+fn tap_once(
+    patch: &mut TypedModelPatch,
+    taps: &mut HashMap<OutletId, OutletId>,
+    model: &TypedModel,
+    outlet: OutletId,
+) -> TractResult<OutletId> {
+    if let Some(tapped) = taps.get(&outlet) {
+        return Ok(*tapped);
+    }
+    let tapped = patch.tap_model(model, outlet)?;
+    taps.insert(outlet, tapped);
+    Ok(tapped)
+}
+
 /// Wires a copy of row-local node `node_id` into `patch`, its data input replaced by `data`
 /// and its constants tapped from `model`.
 fn rewire_row_local(
     patch: &mut TypedModelPatch,
+    taps: &mut HashMap<OutletId, OutletId>,
     model: &TypedModel,
     node_id: usize,
     data: OutletId,
@@ -614,7 +632,7 @@ fn rewire_row_local(
     for input in &node.inputs {
         let is_const = model.outlet_fact(*input)?.konst.is_some();
         inputs.push(if is_const {
-            patch.tap_model(model, *input)?
+            tap_once(patch, taps, model, *input)?
         } else {
             data
         });

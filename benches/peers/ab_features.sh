@@ -6,7 +6,8 @@
 #   bash benches/peers/ab_features.sh OLD_DIR NEW_DIR [MODEL]
 #
 # OLD_DIR and NEW_DIR each hold an `hfloc` binary (e.g. a copy of target/debug from an older
-# commit). MODEL defaults to models/hfnet-fp32.onnx. SIZES (default "640x480 320x240"),
+# commit). MODEL defaults to models/hfnet-fp32.onnx, OLD_MODEL (the old build's model, when
+# the network changed between the builds) to MODEL. SIZES (default "640x480 320x240"),
 # THREADS (default "1 2"), REPEAT (runs per median, default 10) and ROUNDS (default 3).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
@@ -14,7 +15,8 @@ cd "$root"
 [ $# -ge 2 ] || { sed -n 2,10p "$0" >&2; exit 2; }
 old=$1
 new=$2
-model=${3:-models/hfnet-fp32.onnx}
+new_model=${3:-models/hfnet-fp32.onnx}
+old_model=${OLD_MODEL:-$new_model}
 image=maps/fountain-P11/images/0000.jpg
 for side in old new; do
   [ -x "${!side}/hfloc" ] || { echo "ab_features.sh: no executable ${!side}/hfloc" >&2; exit 1; }
@@ -25,7 +27,8 @@ for size in ${SIZES:-640x480 320x240}; do
   for threads in ${THREADS:-1 2}; do
     for round in $(seq "${ROUNDS:-3}"); do
       for side in old new; do
-        "${!side}/hfloc" features --model "$model" --width "${size%x*}" --height "${size#*x}" \
+        model_var=${side}_model
+        "${!side}/hfloc" features --model "${!model_var}" --width "${size%x*}" --height "${size#*x}" \
           --threads "$threads" --repeat "${REPEAT:-10}" --image "$image" 2>/dev/null \
           | awk -v s="$size" -v t="$threads" -v r="$round" -v side="$side" \
               'NR == 2 { printf "%-8s %-7s %-5s %-3s %9s %9s %9s %9s\n", s, t, r, side, $5, $6, $8, $9 }'

@@ -6,7 +6,8 @@
 #   bash benches/peers/ab_localize.sh OLD_DIR NEW_DIR [MODEL]
 #
 # OLD_DIR and NEW_DIR each hold an `hfloc` and an `hfmap` binary (e.g. a copy of
-# target/debug from an older commit). MODEL defaults to models/hfnet-fp32.onnx; extra
+# target/debug from an older commit). MODEL defaults to models/hfnet-fp32.onnx, and OLD_MODEL
+# (the old build's model, when the network changed between the builds) to MODEL; extra
 # `hfloc localize` flags go in LOCALIZE_FLAGS and `hfmap build` flags in BUILD_FLAGS
 # (e.g. BUILD_FLAGS="--width 320 --height 240"). ROUNDS defaults to 2.
 set -euo pipefail
@@ -16,17 +17,20 @@ cd "$root"
 old=$1
 new=$2
 model=${3:-models/hfnet-fp32.onnx}
+old_model=${OLD_MODEL:-$model}
+new_model=$model
 rounds=${ROUNDS:-2}
 scene=maps/fountain-P11
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 for side in old new; do
   dir=${!side}
+  model_var=${side}_model
   for tool in hfloc hfmap; do
     [ -x "$dir/$tool" ] || { echo "ab_localize.sh: no executable $dir/$tool" >&2; exit 1; }
   done
   # shellcheck disable=SC2086 # BUILD_FLAGS is a list of flags
-  "$dir/hfmap" build --dataset "$scene" --model "$model" ${BUILD_FLAGS:-} \
+  "$dir/hfmap" build --dataset "$scene" --model "${!model_var}" ${BUILD_FLAGS:-} \
     --out "$work/$side.hfmap" >"$work/$side-build.log" 2>&1 \
     || { echo "ab_localize.sh: $dir/hfmap build failed:" >&2; tail -5 "$work/$side-build.log" >&2; exit 1; }
 done
@@ -34,9 +38,10 @@ echo "cpu: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //'), 
 for round in $(seq "$rounds"); do
   for side in old new; do
     dir=${!side}
+    model_var=${side}_model
     # shellcheck disable=SC2086 # LOCALIZE_FLAGS is a list of flags
     /usr/bin/time -f "%M" -o "$work/rss" "$dir/hfloc" localize --map "$work/$side.hfmap" \
-      --model "$model" ${LOCALIZE_FLAGS:-} --camera "$scene/cameras.txt" --images "$scene/images" \
+      --model "${!model_var}" ${LOCALIZE_FLAGS:-} --camera "$scene/cameras.txt" --images "$scene/images" \
       --out "$work/$side-poses.txt" 2>"$work/$side.log" || true
     stages=$(grep -m1 '^median ms' "$work/$side.log" || echo "no timing table (see below)")
     printf 'round %s %-3s %s  peak RSS %s MiB\n' "$round" "$side" "$stages" \

@@ -80,6 +80,32 @@ class Augmentation(unittest.TestCase):
         self.assertTrue(((augmented >= 0) & (augmented <= 1)).all())
         self.assertGreater((augmented - images).abs().mean().item(), 1e-3)
 
+    def test_low_light_frames_are_brightened_to_the_runtimes_exposure_target(self):
+        generator = torch.Generator().manual_seed(0)
+        images = torch.rand(64, 1, 48, 64) * 0.8 + 0.1
+        dark = augment.low_light(images.clone(), generator)
+        changed = (dark - images).abs().flatten(1).mean(dim=1) > 1e-3
+        self.assertTrue(8 <= changed.sum().item() <= 28)  # a quarter of 64, give or take
+        levels = torch.quantile(dark[changed].flatten(1), augment.EXPOSURE_PERCENTILE, dim=1)
+        # Gain-limited frames (the darkest exposures) stay below the target, none goes above it.
+        self.assertTrue((levels <= augment.EXPOSURE_TARGET + 2.0 / 255.0).all())
+        self.assertGreater((levels > augment.EXPOSURE_TARGET - 2.0 / 255.0).float().mean().item(), 0.3)
+        self.assertTrue(torch.equal(dark[~changed], images[~changed]))
+
+    def test_low_light_noise_grows_as_the_exposure_shortens(self):
+        flat = torch.full((2, 1, 64, 64), 0.5)
+        generator = torch.Generator().manual_seed(0)
+        saved = augment.LOW_LIGHT_EXPOSURE
+        try:
+            spread = {}
+            for exposure in (0.3, 0.03):
+                augment.LOW_LIGHT_EXPOSURE = (exposure, exposure)
+                frame = augment.low_light(flat.clone(), generator, share=1.0)
+                spread[exposure] = (frame.std() / frame.mean()).item()
+        finally:
+            augment.LOW_LIGHT_EXPOSURE = saved
+        self.assertGreater(spread[0.03], 2.0 * spread[0.3])
+
     def test_motion_blur_kernels_preserve_a_flat_image(self):
         generator = torch.Generator().manual_seed(0)
         flat = torch.full((6, 1, 20, 20), 0.4)
@@ -101,7 +127,7 @@ class ImagenetInitialisation(unittest.TestCase):
                     module.weight.uniform_(0.5, 1.5)
                     module.bias.uniform_(-0.2, 0.2)
         reference.eval()
-        model = student.HfNet(student.STUDENT).eval()
+        model = student.HfNet(student.SHIPPED).eval()
         counts = student.init_from_imagenet(model, reference.state_dict())
         self.assertGreater(counts["exact"], 250)
         self.assertGreater(counts["partial"], 0)
@@ -116,6 +142,20 @@ class ImagenetInitialisation(unittest.TestCase):
         # Zero padding differs at the border (the gray stem pads 0.5 gray, not the mean).
         interior = (Ellipsis, slice(2, -2), slice(2, -2))
         torch.testing.assert_close(x[interior], expected[interior], atol=1e-4, rtol=1e-4)
+
+    def test_the_thinner_shipped_student_starts_from_the_checkpoints_leading_channels(self):
+        import torchvision
+
+        torch.manual_seed(0)
+        reference = torchvision.models.mobilenet_v2(weights=None).state_dict()
+        model = student.HfNet(student.W075_SEPARABLE)
+        counts = student.init_from_imagenet(model, reference)
+        beyond_layer_17 = [k for k in reference if k.startswith(("features.18.", "classifier."))]
+        self.assertEqual(counts["skipped"], len(beyond_layer_17))
+        self.assertGreater(counts["partial"], 200)
+        own = model.state_dict()
+        expand = own["encoder.layers.3.block.0.0.weight"]
+        torch.testing.assert_close(expand, reference["features.3.conv.0.0.weight"][: expand.shape[0], : expand.shape[1]])
 
 
 if __name__ == "__main__":

@@ -1,6 +1,9 @@
-"""Photometric augmentation of the student's input (HF-Net/SuperPoint-style), applied in a random
-order per batch: additive Gaussian noise, motion blur, brightness and contrast. Each image gets
-each operation with probability 0.5 and its own parameters; targets stay those of the clean image.
+"""Photometric augmentation of the student's input, targets staying those of the clean image.
+
+First a sensor in low light (a quarter of the images): what a camera records at night without a
+long exposure, then brightened as the runtime brightens every frame. Then HF-Net/SuperPoint's
+operations in a random order per batch: additive Gaussian noise, motion blur, brightness and
+contrast, each with probability 0.5 and its own parameters per image.
 """
 
 from __future__ import annotations
@@ -16,6 +19,21 @@ NOISE_STD_MAX = 10.0 / 255.0
 MOTION_BLUR_MAX_KERNEL = 7
 BRIGHTNESS_MAX = 50.0 / 255.0
 CONTRAST_RANGE = (0.5, 1.5)
+#: The low-light sensor: the share of images it darkens, and the ranges its parameters are drawn
+#: from per image (exposure and full well log-uniform). They bracket `hfmap eval`'s dark
+#: condition (tools/hfmap/src/eval/dark.rs: exposure 0.06, full well 6,000 e-, read noise 3 e-,
+#: blur 0.7 px), so the student learns the condition's family, not its one point.
+LOW_LIGHT_PROBABILITY = 0.25
+LOW_LIGHT_GAMMA = 2.2
+LOW_LIGHT_EXPOSURE = (0.02, 0.3)
+LOW_LIGHT_FULL_WELL_E = (3000.0, 12000.0)
+LOW_LIGHT_READ_NOISE_E = (1.0, 5.0)
+LOW_LIGHT_BLUR_SIGMA = (0.3, 1.0)
+#: The runtime's exposure normalisation (crates/hfloc-net/src/preprocess.rs, normalize_exposure,
+#: with the default target): the 99th percentile brought to 0.55 by a gain in [1, 8].
+EXPOSURE_TARGET = 0.55
+EXPOSURE_PERCENTILE = 0.99
+EXPOSURE_MAX_GAIN = 8.0
 
 
 def _uniform(count: int, low: float, high: float, generator: torch.Generator) -> torch.Tensor:
@@ -61,11 +79,56 @@ def contrast(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     return torch.where(_chosen(images, generator), (images - mean) * factor + mean, images)
 
 
+def _log_uniform(count: int, low: float, high: float, generator: torch.Generator) -> torch.Tensor:
+    return torch.exp(_uniform(count, math.log(low), math.log(high), generator))
+
+
+def gaussian_blur(images: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """A separable Gaussian of standard deviation sigma[i] on image i (5 taps, replicated border)."""
+    batch = images.shape[0]
+    taps = torch.arange(-2, 3, dtype=images.dtype)
+    kernels = torch.exp(-0.5 * (taps.view(1, -1) / sigma.view(-1, 1)) ** 2)
+    kernels = kernels / kernels.sum(dim=1, keepdim=True)
+    x = F.pad(images.transpose(0, 1), (2, 2, 2, 2), mode="replicate")
+    x = F.conv2d(x, kernels.view(batch, 1, 1, 5), groups=batch)
+    x = F.conv2d(x, kernels.view(batch, 1, 5, 1), groups=batch)
+    return x.transpose(0, 1)
+
+
+def normalize_exposure(images: torch.Tensor) -> torch.Tensor:
+    """The runtime's exposure normalisation, per image (see EXPOSURE_TARGET)."""
+    level = torch.quantile(images.flatten(1), EXPOSURE_PERCENTILE, dim=1).clamp(min=1.0 / 255.0)
+    gain = (EXPOSURE_TARGET / level).clamp(1.0, EXPOSURE_MAX_GAIN).view(-1, 1, 1, 1)
+    return (images * gain).clamp(max=1.0)
+
+
+def low_light(images: torch.Tensor, generator: torch.Generator,
+              share: float = LOW_LIGHT_PROBABILITY) -> torch.Tensor:
+    """A sensor at night, on `share` of the images: the display-gamma
+    frame linearised, blurred by the optics, scaled by a short exposure, counted in electrons with
+    shot noise (Gaussian with variance equal to the signal, the Poisson law's large-count limit)
+    and read noise, re-encoded to 8 bits, then brightened as the runtime brightens it."""
+    batch = images.shape[0]
+    linear = gaussian_blur(images.pow(LOW_LIGHT_GAMMA), _uniform(batch, *LOW_LIGHT_BLUR_SIGMA, generator))
+    exposure = _log_uniform(batch, *LOW_LIGHT_EXPOSURE, generator).view(-1, 1, 1, 1)
+    full_well = _log_uniform(batch, *LOW_LIGHT_FULL_WELL_E, generator).view(-1, 1, 1, 1)
+    read_noise = _uniform(batch, *LOW_LIGHT_READ_NOISE_E, generator).view(-1, 1, 1, 1)
+    signal = linear.clamp(min=0.0) * exposure * full_well
+    noise = torch.randn(images.shape, generator=generator) * torch.sqrt(signal + read_noise**2)
+    recorded = ((signal + noise) / full_well).clamp(0.0, 1.0)
+    frame = torch.round(255.0 * recorded.pow(1.0 / LOW_LIGHT_GAMMA)) / 255.0
+    chosen = torch.rand(batch, generator=generator) < share
+    return torch.where(chosen.view(-1, 1, 1, 1), normalize_exposure(frame), images)
+
+
 OPERATIONS = (gaussian_noise, motion_blur, brightness, contrast)
 
 
-def photometric(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+def photometric(images: torch.Tensor, generator: torch.Generator,
+                low_light_share: float = LOW_LIGHT_PROBABILITY) -> torch.Tensor:
     """images [B, 1, H, W] in [0, 1] -> augmented copy, clamped to [0, 1] after every operation."""
+    if low_light_share > 0:
+        images = low_light(images, generator, low_light_share)
     for index in torch.randperm(len(OPERATIONS), generator=generator).tolist():
         images = OPERATIONS[index](images, generator).clamp_(0.0, 1.0)
     return images

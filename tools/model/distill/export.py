@@ -10,7 +10,6 @@ Usage: python -m distill.export [--checkpoint build/cache/distill/run/checkpoint
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
 import json
 import os
@@ -24,7 +23,7 @@ import torch
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import hfnet  # noqa: E402
 import quantize  # noqa: E402
-from distill.student import STUDENT, build_student  # noqa: E402
+from hfnet import HfNetConfig  # noqa: E402
 from distill.targets import CACHE_ROOT, crop_resize, is_validation, pool_images  # noqa: E402
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[3]
@@ -76,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.checkpoint.is_file():
         raise ExportError(f"checkpoint {args.checkpoint} is missing: run python -m distill.train")
     state = torch.load(args.checkpoint, map_location="cpu")
-    model = build_student(imagenet=False)
+    model = hfnet.HfNet(HfNetConfig(**state["config"]))
     model.load_state_dict(state["model"])
     model.eval()
     steps = state["step"]
@@ -102,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         os.replace(staged_fp32, fp32_path)
         os.replace(staged_int8, int8_path)
     summary = {
-        "config": dataclasses.asdict(STUDENT),
+        "config": state["config"],
         "input_size": f"{args.height}x{args.width}",
         "training_steps": steps,
         "fp32_vs_pytorch_max_abs": errors,

@@ -1,14 +1,21 @@
-"""The student HF-Net as shipped, and its ImageNet initialisation.
+"""The student networks and their ImageNet initialisation.
 
-The only ImageNet MobileNetV2 reachable here is torchvision's width-1.0 checkpoint, so the student
-is HF-Net at width 1.0: every encoder tensor that has the checkpoint's shape starts from it, and the
-three layers where hfnet's MOBILENET_DEF widens the stride-8 branch (layers 6-8: 64 and 128
-channels instead of 32 and 32) start from the checkpoint's channels with the new ones random.
-Width 0.75 has no checkpoint to start from (MODEL.md measures what that costs at run time).
+`SHIPPED` is the network in models/ (width 1.0, full 3x3 heads). `W075_SEPARABLE` is the one
+issue #13 chose by its cost in tract: the paper's width 0.75 with depthwise-separable 3x3 head
+convolutions, 1.86 G multiply-adds at 640x480 against 4.03 G; trained once, it was not shipped
+(MODEL.md, "Student v2"). `distill.train --student NAME` picks one; the checkpoint records the
+configuration and `distill.export` builds the network from it.
+
+The only ImageNet MobileNetV2 reachable here is torchvision's width-1.0 checkpoint: every encoder
+tensor starts from the block where its shape and the checkpoint's overlap. At width 1.0 that is
+the whole checkpoint except where hfnet's MOBILENET_DEF widens the stride-8 branch (layers 6-8:
+the extra channels start random, their weights into copied outputs zeroed); a thinner network
+starts from the checkpoint's leading channels. The heads start random.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Dict
@@ -21,7 +28,10 @@ from hfnet import BN_EPS, HfNet, HfNetConfig  # noqa: E402
 #: The shipped student: width 1.0 (ImageNet init), DISK's 128-d descriptors, the global teacher's
 #: 512 dims, and 8 NetVLAD clusters, which keeps the K*C x G projection at 1.3 M parameters so the
 #: fp32 and int8 files fit in 20 MB together (K = 32 alone would be 21 MB of fp32 projection).
-STUDENT = HfNetConfig(width=1.0, descriptor_dim=128, detector_hidden=128, clusters=8, global_dim=512)
+SHIPPED = HfNetConfig(width=1.0, descriptor_dim=128, detector_hidden=128, clusters=8, global_dim=512)
+#: The cheaper candidate of issue #13: 0.5-0.8x the shipped student's time in tract.
+W075_SEPARABLE = dataclasses.replace(SHIPPED, width=0.75, separable_heads=True)
+STUDENTS = {"shipped": SHIPPED, "w075-sep": W075_SEPARABLE}
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -97,7 +107,8 @@ def init_from_imagenet(model: HfNet, state: Dict[str, torch.Tensor]) -> Dict[str
             target[: value.shape[0], value.shape[1]:] = 0.0
         counts["partial"] += 1
     if stem_offset is not None:
-        own["encoder.layers.0.1.running_mean"] -= stem_offset
+        running_mean = own["encoder.layers.0.1.running_mean"]
+        running_mean -= stem_offset[: len(running_mean)]
     _compensate_bn_eps(own, state)
     model.load_state_dict(own)
     return counts
@@ -119,8 +130,8 @@ def _compensate_bn_eps(own: Dict[str, torch.Tensor], state: Dict[str, torch.Tens
         gamma[:count] *= torch.sqrt(var[:count] + BN_EPS) / torch.sqrt(var[:count] + TORCHVISION_BN_EPS)
 
 
-def build_student(imagenet: bool = True) -> HfNet:
-    model = HfNet(STUDENT)
+def build_student(config: HfNetConfig = SHIPPED, imagenet: bool = True) -> HfNet:
+    model = HfNet(config)
     if imagenet:
         init_from_imagenet(model, imagenet_state())
     return model

@@ -31,7 +31,8 @@ from torch.nn import functional as F
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 from distill.augment import photometric  # noqa: E402
-from distill.student import STUDENT, build_student  # noqa: E402
+from distill.augment import LOW_LIGHT_PROBABILITY  # noqa: E402
+from distill.student import STUDENTS, build_student  # noqa: E402
 from distill.targets import CACHE_ROOT  # noqa: E402
 
 LOSS_NAMES = ("global", "local", "keypoints")
@@ -180,6 +181,27 @@ def plot_losses(rows: List[Dict[str, float]], path: pathlib.Path) -> None:
     os.replace(temporary, path)
 
 
+def keep_freed_memory() -> None:
+    """Tells glibc's malloc to keep what a step frees instead of returning it to the system.
+
+    A step allocates and frees activations of up to 120 MB, which glibc serves with fresh
+    mmaps; faulting their pages in again every step took half of each step's time (7.3 M minor
+    faults and 29 s of system time in 8 steps). With mmap off and no trimming the heap settles at
+    a step's peak. Not glibc: nothing to do.
+    """
+    import ctypes
+    import ctypes.util
+
+    m_trim_threshold, m_mmap_max = -1, -4
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    mallopt(m_mmap_max, 0)
+    mallopt(m_trim_threshold, 2**31 - 1)
+
+
 def main(argv: List[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--targets", type=pathlib.Path, default=CACHE_ROOT / "targets-240x320")
@@ -194,8 +216,17 @@ def main(argv: List[str] | None = None) -> int:
     parser.add_argument("--validate-every", type=int, default=250)
     parser.add_argument("--max-minutes", type=float, default=0.0, help="stop (resumably) after this long")
     parser.add_argument("--no-imagenet", action="store_true", help="random encoder initialisation")
+    parser.add_argument("--student", choices=sorted(STUDENTS), default="shipped",
+                        help="network configuration (distill/student.py)")
+    parser.add_argument("--low-light-share", type=float, default=LOW_LIGHT_PROBABILITY,
+                        help="share of images the low-light sensor darkens (0: none, as the shipped "
+                             "student was trained)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    keep_freed_memory()
+    # The checkpoint's leading channels, sliced into the thinner student, feed denormal floats
+    # through the first steps; flushing them to zero made a step 1.4x faster on x86.
+    torch.set_flush_denormal(True)
     started = time.time()
 
     train = Targets(args.targets, "train")
@@ -204,7 +235,8 @@ def main(argv: List[str] | None = None) -> int:
 
     args.run.mkdir(parents=True, exist_ok=True)
     checkpoint_path = args.run / "checkpoint.pt"
-    model = build_student(imagenet=not args.no_imagenet)
+    config = STUDENTS[args.student]
+    model = build_student(config, imagenet=not args.no_imagenet)
     weights = torch.zeros(3, requires_grad=True)
     optimizer = torch.optim.Adam([*model.parameters(), weights], lr=args.lr)
     generator = torch.Generator().manual_seed(args.seed)
@@ -212,7 +244,7 @@ def main(argv: List[str] | None = None) -> int:
     step = 0
     if checkpoint_path.is_file():
         state = torch.load(checkpoint_path, map_location="cpu")
-        if state["config"] != dataclasses.asdict(STUDENT):
+        if state["config"] != dataclasses.asdict(config):
             raise TrainError(f"{checkpoint_path} was trained with another student configuration")
         model.load_state_dict(state["model"])
         with torch.no_grad():
@@ -227,7 +259,7 @@ def main(argv: List[str] | None = None) -> int:
     def checkpoint() -> None:
         save_atomic({"model": model.state_dict(), "weights": weights.detach().clone(),
                      "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
-                     "rows": rows, "step": step, "config": dataclasses.asdict(STUDENT),
+                     "rows": rows, "step": step, "config": dataclasses.asdict(config),
                      "args": {k: str(v) for k, v in vars(args).items()}}, checkpoint_path)
         write_log(rows, args.run)
 
@@ -241,7 +273,7 @@ def main(argv: List[str] | None = None) -> int:
             group["lr"] = learning_rate(step, args.steps, args.lr, args.warmup)
         indices = torch.randint(len(train), (args.batch_size,), generator=generator)
         batch = train.batch(indices)
-        batch["image"] = photometric(batch["image"], generator)
+        batch["image"] = photometric(batch["image"], generator, args.low_light_share)
         losses = task_losses(model(batch["image"]), batch)
         total = kendall_total(losses, weights)
         optimizer.zero_grad(set_to_none=True)

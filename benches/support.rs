@@ -441,6 +441,7 @@ pub fn assemble_map(
         point_image_indices: indices,
         obs_point,
         obs_xy,
+        obs_stand_in: Vec::new(),
         obs_desc,
     })
 }

@@ -37,10 +37,22 @@ fn localize(
     out: &Path,
     extra: &[&str],
 ) -> Outcome {
+    localize_against(&scene_map().path, images, list, camera, out, extra)
+}
+
+/// `hfloc localize` against `map` with `extra` options (the shipped model unless they name one).
+fn localize_against(
+    map: &Path,
+    images: &Path,
+    list: Option<&Path>,
+    camera: &Path,
+    out: &Path,
+    extra: &[&str],
+) -> Outcome {
     let mut args = vec![
         os("localize"),
         os("--map"),
-        os(&scene_map().path),
+        os(map),
         os("--images"),
         os(images),
         os("--camera"),
@@ -78,11 +90,13 @@ fn copy_image(name: &str, to: &Path) {
     std::fs::copy(scene().join("images").join(name), to.join(name)).unwrap();
 }
 
-#[test]
-fn map_built_from_the_references_localizes_every_query_near_its_ground_truth() {
+/// Localizes the scene's queries against `map` and checks that each one is near its ground
+/// truth.
+fn assert_every_query_localizes_against(map: &Path) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("poses.txt");
-    localize(
+    localize_against(
+        map,
         &scene().join("images"),
         Some(&scene().join("queries.txt")),
         &scene().join("cameras.txt"),
@@ -94,6 +108,47 @@ fn map_built_from_the_references_localizes_every_query_near_its_ground_truth() {
     let names: Vec<&str> = poses.iter().map(|(n, _)| n.as_str()).collect();
     assert_eq!(names, queries());
     assert_near_ground_truth(&poses);
+}
+
+#[test]
+fn map_built_from_the_references_localizes_every_query_near_its_ground_truth() {
+    assert_every_query_localizes_against(&scene_map().path);
+}
+
+#[test]
+fn map_with_stand_ins_searches_fewer_rows_and_still_localizes_every_query() {
+    let dir = tempfile::tempdir().unwrap();
+    let map = dir.path().join("stand-ins.hfmap");
+    run(
+        "hfmap",
+        [
+            os("build"),
+            os("--dataset"),
+            os(scene()),
+            os("--model"),
+            os(model()),
+            os("--width"),
+            os(WIDTH),
+            os("--height"),
+            os(HEIGHT),
+            os("--max-keypoints"),
+            os(MAX_KEYPOINTS),
+            os("--stand-in-cos"),
+            os("0.9"),
+            os("--no-progress"),
+            os("--out"),
+            os(&map),
+        ],
+    )
+    .expect_code(0);
+    let info = run("hfmap", [os("info"), os(&map)]);
+    info.expect_code(0);
+    assert!(
+        info.stdout.contains("stand-ins                yes"),
+        "{}",
+        info.stdout
+    );
+    assert_every_query_localizes_against(&map);
 }
 
 #[test]
@@ -255,23 +310,13 @@ fn damaged_or_old_map_is_refused_saying_what_is_wrong() {
     for (case, damaged, needles) in cases {
         let map = dir.path().join("damaged.hfmap");
         std::fs::write(&map, damaged).unwrap();
-        let outcome = run(
-            "hfloc",
-            [
-                os("localize"),
-                os("--map"),
-                os(&map),
-                os("--model"),
-                os(model()),
-                os("--images"),
-                os(scene().join("images")),
-                os("--list"),
-                os(&list),
-                os("--camera"),
-                os(scene().join("cameras.txt")),
-                os("--out"),
-                os(&out),
-            ],
+        let outcome = localize_against(
+            &map,
+            &scene().join("images"),
+            Some(&list),
+            &scene().join("cameras.txt"),
+            &out,
+            &[],
         );
         outcome.expect_code(1);
         for needle in needles {

@@ -264,6 +264,7 @@ pub fn synthetic_map(spec: &SyntheticSpec) -> MapData {
         point_image_indices,
         obs_point,
         obs_xy,
+        obs_stand_in: Vec::new(),
         obs_desc,
     }
 }

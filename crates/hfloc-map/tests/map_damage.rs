@@ -3,8 +3,8 @@
 
 mod common;
 
-use hfloc_map::map::header::HEADER_LEN;
-use hfloc_map::map::{Map, MapError, MapView, ObsDescriptors, OpenOptions};
+use hfloc_map::map::header::{FORMAT_VERSION, HEADER_LEN};
+use hfloc_map::map::{Map, MapError, MapView, NO_STAND_IN, ObsDescriptors, OpenOptions};
 use hfloc_map::synthetic::{SyntheticSpec, synthetic_map};
 
 const NO_CHECKSUM: OpenOptions = OpenOptions {
@@ -69,13 +69,16 @@ fn unknown_version_is_refused_naming_found_and_supported() {
             err,
             MapError::UnsupportedVersion {
                 found: 7,
-                supported: 3
+                supported: FORMAT_VERSION
             }
         ),
         "{err}"
     );
     let message = err.to_string();
-    assert!(message.contains('7') && message.contains('3'), "{message}");
+    assert!(
+        message.contains('7') && message.contains(&FORMAT_VERSION.to_string()),
+        "{message}"
+    );
 }
 
 #[test]
@@ -387,6 +390,112 @@ fn image_range_past_the_observations_is_refused_as_index_out_of_range() {
             err,
             MapError::IndexOutOfRange {
                 array: "images.obs_end",
+                ..
+            }
+        ),
+        "{err}"
+    );
+}
+
+/// The small synthetic map where each observation of image 1 has as stand-in the first other
+/// image that sees its point, image 1's rows reordered as the map compiler orders them.
+fn map_with_stand_ins() -> hfloc_map::MapData {
+    let mut data = synthetic_map(&SyntheticSpec::small());
+    let (start, end) = (
+        data.images[1].obs_start as usize,
+        data.images[1].obs_end as usize,
+    );
+    let stand_in_of = |row: usize| {
+        let p = data.obs_point[row] as usize;
+        let images = &data.point_image_indices
+            [data.point_image_offsets[p] as usize..data.point_image_offsets[p + 1] as usize];
+        images
+            .iter()
+            .copied()
+            .find(|&i| i != 1)
+            .unwrap_or(NO_STAND_IN)
+    };
+    let mut rows: Vec<(u32, usize)> = (start..end)
+        .map(|row| (stand_in_of(row).wrapping_add(1), row))
+        .collect();
+    rows.sort_unstable();
+    let dim = data.params.local_desc_dim as usize;
+    let ObsDescriptors::F16(desc) = &data.obs_desc else {
+        panic!("the small synthetic map stores f16 descriptors");
+    };
+    let mut reordered = desc.clone();
+    let (points, xy) = (data.obs_point.clone(), data.obs_xy.clone());
+    data.obs_stand_in = vec![NO_STAND_IN; data.obs_point.len()];
+    for (offset, &(key, row)) in rows.iter().enumerate() {
+        let to = start + offset;
+        data.obs_point[to] = points[row];
+        data.obs_xy[to] = xy[row];
+        data.obs_stand_in[to] = key.wrapping_sub(1);
+        reordered[to * dim..(to + 1) * dim].copy_from_slice(&desc[row * dim..(row + 1) * dim]);
+    }
+    data.obs_desc = ObsDescriptors::F16(reordered);
+    data
+}
+
+#[test]
+fn a_map_with_stand_ins_ordered_within_each_image_opens() {
+    let data = map_with_stand_ins();
+    data.validate().unwrap();
+    let file = common::aligned(&common::unchecked_file_bytes(&data));
+    let view = MapView::from_bytes(&file, OpenOptions::default()).unwrap();
+    let obs = view.image_observations(1).unwrap();
+    assert_eq!(obs.stand_ins.len(), obs.len());
+    assert!(obs.stand_ins.iter().any(|&s| s != NO_STAND_IN));
+}
+
+#[test]
+fn stand_ins_that_are_out_of_order_own_or_missing_images_or_short_are_refused() {
+    let data = map_with_stand_ins();
+    let image = &data.images[1];
+    let (start, last) = (image.obs_start as usize, image.obs_end as usize - 1);
+    assert_ne!(
+        data.obs_stand_in[last], NO_STAND_IN,
+        "the last row has a stand-in"
+    );
+    let refused = |edit: &dyn Fn(&mut hfloc_map::MapData)| {
+        let mut data = map_with_stand_ins();
+        edit(&mut data);
+        let file = common::aligned(&common::unchecked_file_bytes(&data));
+        MapView::from_bytes(&file, OpenOptions::default()).unwrap_err()
+    };
+    // A searched row after rows with a stand-in.
+    let err = refused(&|d| d.obs_stand_in[last] = NO_STAND_IN);
+    assert!(
+        matches!(
+            err,
+            MapError::NotSorted {
+                array: "obs_stand_in",
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let err = refused(&|d| d.obs_stand_in[start] = 1);
+    assert!(err.to_string().contains("its own image"), "{err}");
+    let err = refused(&|d| d.obs_stand_in[start] = 9_999);
+    assert!(
+        matches!(
+            err,
+            MapError::IndexOutOfRange {
+                array: "obs_stand_in",
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let err = refused(&|d| {
+        d.obs_stand_in.pop();
+    });
+    assert!(
+        matches!(
+            err,
+            MapError::InconsistentLengths {
+                what: "obs_stand_in",
                 ..
             }
         ),

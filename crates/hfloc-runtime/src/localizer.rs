@@ -16,7 +16,7 @@ use hfloc_core::matching::{
 use hfloc_core::pose::Pose;
 use hfloc_core::ransac::{PnpRansac, PnpRansacConfig};
 use hfloc_core::retrieval::{MAX_PRIORS, Pca, Prior, top_k};
-use hfloc_map::map::{DescriptorRows, MapView};
+use hfloc_map::map::{DescriptorRows, MapView, NO_STAND_IN, ObservationsView};
 use hfloc_net::{FeatureExtractor, Features, NetError};
 
 /// Parameters of the localizer; the defaults are the paper's.
@@ -474,32 +474,25 @@ impl<'m> Localizer<'m> {
         Ok(estimate.num_inliers >= self.config.ransac.min_inliers)
     }
 
-    /// The place's observations as row blocks, one per reference image, read in place from
-    /// the map (no copy); images beyond the block capacity are dropped, in place order
+    /// The place's observations as row blocks read in place from the map (no copy): of each
+    /// reference image, the rows without a stand-in and those whose stand-in image is not in
+    /// the place; a row whose stand-in is in the place is a near-duplicate of a row searched
+    /// there. The map keeps each image's rows grouped by stand-in, so these are a few runs;
+    /// adjacent ones are merged. Runs beyond the block capacity are dropped, in place order
     /// (deterministic), and reported.
     fn gather_place(&self, place: &Place) -> (RowBlocks<'m>, bool) {
-        let map = self.map;
         let mut blocks = RowBlocks::new();
-        let mut truncated = false;
         for &frame in &place.frames {
-            let Some(obs) = map.image_observations(frame as usize) else {
+            let Some(obs) = self.map.image_observations(frame as usize) else {
                 continue;
             };
-            let descriptors = match obs.desc {
-                DescriptorRows::F16(d) => DbDescriptors::F16(d),
-                DescriptorRows::I8 { data, scale } => DbDescriptors::I8 { data, scale },
-            };
-            let block = RowBlock {
-                first_row: obs.first,
-                points: obs.points,
-                descriptors,
-            };
-            if blocks.push(block).is_err() {
-                truncated = true;
-                break;
+            for rows in searched_rows(obs.stand_ins, obs.len(), &place.frames) {
+                if blocks.push(row_block(&obs, rows)).is_err() {
+                    return (blocks, true);
+                }
             }
         }
-        (blocks, truncated)
+        (blocks, false)
     }
 
     /// The reference image whose observations gave the most inliers.
@@ -535,6 +528,77 @@ impl<'m> Localizer<'m> {
     }
 }
 
+/// The rows of one image that a place searches, as merged contiguous ranges: those without a
+/// stand-in and those whose stand-in image is not among `place_frames`. `stand_ins` holds
+/// the image's rows' stand-ins in the map's order (grouped by stand-in), or is empty when
+/// the map has none (then all `len` rows, one range).
+fn searched_rows<'a>(
+    stand_ins: &'a [u32],
+    len: usize,
+    place_frames: &'a [u32],
+) -> impl Iterator<Item = std::ops::Range<usize>> + 'a {
+    let searched = |s: u32| s == NO_STAND_IN || !place_frames.contains(&s);
+    let mut next = 0;
+    std::iter::from_fn(move || {
+        // Skip the rows whose stand-in is in the place, then take every searched row after.
+        while next < len && !stand_ins.get(next).is_none_or(|&s| searched(s)) {
+            next += 1;
+        }
+        if next >= len {
+            return None;
+        }
+        let start = next;
+        while next < len && stand_ins.get(next).is_none_or(|&s| searched(s)) {
+            next += 1;
+        }
+        Some(start..next)
+    })
+}
+
+/// Rows `rows` of an image's observations as one block, in place.
+fn row_block<'m>(obs: &ObservationsView<'m>, rows: std::ops::Range<usize>) -> RowBlock<'m> {
+    let values = rows.start * obs.dim..rows.end * obs.dim;
+    let descriptors = match obs.desc {
+        DescriptorRows::F16(d) => DbDescriptors::F16(&d[values]),
+        DescriptorRows::I8 { data, scale } => DbDescriptors::I8 {
+            data: &data[values],
+            scale,
+        },
+    };
+    RowBlock {
+        first_row: obs.first + rows.start as u32,
+        points: &obs.points[rows],
+        descriptors,
+    }
+}
+
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rows(stand_ins: &[u32], len: usize, place: &[u32]) -> Vec<std::ops::Range<usize>> {
+        searched_rows(stand_ins, len, place).collect()
+    }
+
+    #[test]
+    fn a_map_without_stand_ins_searches_every_row_in_one_range() {
+        assert_eq!(rows(&[], 5, &[0, 1]), vec![0..5]);
+        assert!(rows(&[], 0, &[0]).is_empty());
+    }
+
+    #[test]
+    fn rows_whose_stand_in_is_in_the_place_are_skipped_and_the_rest_merged() {
+        let m = NO_STAND_IN;
+        // Image 4's rows: two of its own, then stand-ins 1, 1, 2, 3.
+        let stand_ins = [m, m, 1, 1, 2, 3];
+        assert_eq!(rows(&stand_ins, 6, &[4, 1, 2, 3]), vec![0..2]);
+        assert_eq!(rows(&stand_ins, 6, &[4, 2]), vec![0..4, 5..6]);
+        assert_eq!(rows(&stand_ins, 6, &[4]), vec![0..6]);
+        assert_eq!(rows(&[1, 1, 3], 3, &[1, 0]), vec![2..3]);
+        assert!(rows(&[1, 1], 2, &[1]).is_empty());
+    }
 }

@@ -120,6 +120,7 @@ fn map_data(
         point_image_indices: Vec::new(),
         obs_point: Vec::new(),
         obs_xy: Vec::new(),
+        obs_stand_in: Vec::new(),
         obs_desc: ObsDescriptors::F16(Vec::new()),
     };
     let mut descriptors = Vec::new();

@@ -113,6 +113,7 @@ fn synthetic_map(width: u32, height: u32, dim: usize, global_dim: usize) -> MapD
             .map(|j| [(j % 1000) as f32, (j % 600) as f32])
             .collect(),
         obs_point,
+        obs_stand_in: Vec::new(),
         obs_desc: ObsDescriptors::F16(desc.into_iter().map(f16::from_f32).collect()),
     }
 }

@@ -28,6 +28,7 @@ use hfloc_core::rng::Rng;
 use hfloc_map::map::{DescriptorEncoding, MapCamera};
 use hfloc_net::DetectorConfig;
 use hfloc_runtime::settings::ExtractorSettings;
+use hfmap::assemble::{AssembleSettings, DEFAULT_STAND_IN_COS};
 use hfmap::input::{ReferenceImage, ReferenceSet};
 use hfmap::pairs::ImagePair;
 use hfmap::report::StageSeconds;
@@ -243,8 +244,11 @@ fn main() -> Result<()> {
     let settings = ReduceSettings {
         extractor: &extractor,
         triangulation: &triangulation,
-        encoding: DescriptorEncoding::F16,
-        max_pca_dim: 256,
+        assemble: AssembleSettings {
+            encoding: DescriptorEncoding::F16,
+            max_pca_dim: 256,
+            stand_in_cos: DEFAULT_STAND_IN_COS,
+        },
         out: Some(&args.out),
         threads: args.threads,
     };

@@ -3,11 +3,15 @@
 //! Layout choices follow the map format's reading pattern (crates/hfloc-map/README.md):
 //! points are ordered by their first observation `(image, keypoint)`, so a place's points are
 //! clustered; each image's observations are one contiguous run, in keypoint order (strongest
-//! first, as the detector ranks them).
+//! first, as the detector ranks them), except that observations with a stand-in (a
+//! near-duplicate observation of the same point in another image, [`MapData::obs_stand_in`])
+//! follow the others, grouped by stand-in image.
 
 use half::f16;
 use hfloc_core::retrieval::fit_pca;
-use hfloc_map::map::{BuildParams, DescriptorEncoding, MapData, MapImage, ObsDescriptors};
+use hfloc_map::map::{
+    BuildParams, DescriptorEncoding, MapData, MapImage, NO_STAND_IN, ObsDescriptors,
+};
 
 use crate::error::BuildError;
 use crate::extract::FeatureSet;
@@ -16,6 +20,22 @@ use crate::triangulation::TriangulatedPoint;
 
 /// Largest PCA output dimension, as in HF-Net (4096 → 1024).
 pub const MAX_PCA_DIM: usize = 1024;
+/// Default [`AssembleSettings::stand_in_cos`]: none. At 0.9 a place of fountain-P11 searches
+/// 2.5x fewer rows (91 % of the pairs of observations of one point are that similar), but day
+/// recall at (0.25 m, 2°) on the shared scenes falls (BENCHMARKS.md, "Stand-ins").
+pub const DEFAULT_STAND_IN_COS: f32 = 0.0;
+
+/// How the map's contents are laid out, beyond the extractor's settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AssembleSettings {
+    pub encoding: DescriptorEncoding,
+    /// Largest PCA dimension of the global descriptor (also capped at references − 1).
+    pub max_pca_dim: usize,
+    /// Smallest descriptor cosine at which an observation's descriptor counts as a
+    /// near-duplicate of an earlier observation of the same point, which then stands in for
+    /// it in matching; 0: no stand-ins, every row is searched.
+    pub stand_in_cos: f32,
+}
 
 /// Version string recorded in maps.
 pub fn tool_version() -> String {
@@ -51,9 +71,13 @@ pub fn assemble_map(
     features: &FeatureSet,
     points: &[TriangulatedPoint],
     extractor: &BuildParams,
-    encoding: DescriptorEncoding,
-    max_pca_dim: usize,
+    settings: &AssembleSettings,
 ) -> Result<MapData, BuildError> {
+    let AssembleSettings {
+        encoding,
+        max_pca_dim,
+        stand_in_cos,
+    } = *settings;
     let n_images = references.images.len();
     if features.images.len() != n_images {
         return Err(BuildError::FeatureShape {
@@ -121,13 +145,16 @@ pub fn assemble_map(
     let mut point_image_offsets = Vec::with_capacity(points.len() + 1);
     let mut point_image_indices = Vec::new();
     point_image_offsets.push(0u32);
-    // Per image: (keypoint, point id).
-    let mut per_image: Vec<Vec<(u32, u32)>> = vec![Vec::new(); n_images];
+    // Per image: (stand-in sort key, keypoint, point id); the key is 0 without a stand-in,
+    // else the stand-in image + 1, so sorting puts the always-searched rows first.
+    let mut per_image: Vec<Vec<(u32, u32, u32)>> = vec![Vec::new(); n_images];
+    let mut keys = Vec::new();
     for (id, &p) in order.iter().enumerate() {
         let point = &points[p];
         let id = u32_of("points", id)?;
         points_xyz.push([point.xyz.x as f32, point.xyz.y as f32, point.xyz.z as f32]);
-        for &(image, kp) in &point.observations {
+        stand_in_keys(point, references, features, stand_in_cos, &mut keys)?;
+        for (&(image, kp), &key) in point.observations.iter().zip(&keys) {
             point_image_indices.push(image);
             per_image
                 .get_mut(image as usize)
@@ -135,13 +162,14 @@ pub fn assemble_map(
                     what: "image index of an observation",
                     count: image as usize,
                 })?
-                .push((kp, id));
+                .push((key, kp, id));
         }
         point_image_offsets.push(u32_of("observations", point_image_indices.len())?);
     }
 
     let n_obs: usize = per_image.iter().map(Vec::len).sum();
     let mut obs_point = Vec::with_capacity(n_obs);
+    let mut obs_stand_in = Vec::with_capacity(if stand_in_cos > 0.0 { n_obs } else { 0 });
     let mut obs_xy = Vec::with_capacity(n_obs);
     let mut desc = Vec::with_capacity(n_obs * dim);
     let mut images = Vec::with_capacity(n_images);
@@ -153,7 +181,7 @@ pub fn assemble_map(
     {
         observations.sort_unstable();
         let obs_start = u32_of("observations", obs_point.len())?;
-        for &(kp, point) in observations.iter() {
+        for &(key, kp, point) in observations.iter() {
             let k = kp as usize;
             let (Some(xy), Some(row)) = (
                 f.keypoints.get(k),
@@ -167,6 +195,9 @@ pub fn assemble_map(
                 });
             };
             obs_point.push(point);
+            if stand_in_cos > 0.0 {
+                obs_stand_in.push(key.checked_sub(1).unwrap_or(NO_STAND_IN));
+            }
             obs_xy.push(*xy);
             desc.extend_from_slice(row);
         }
@@ -204,9 +235,71 @@ pub fn assemble_map(
         point_image_offsets,
         point_image_indices,
         obs_point,
+        obs_stand_in,
         obs_xy,
         obs_desc,
     })
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// The stand-in sort key of each of `point`'s observations, in its observation order (by
+/// image): greedily, an observation whose descriptor has cosine `>= cos` with an earlier
+/// observation that has no stand-in itself gets the most similar one's image as its stand-in
+/// (key = image + 1); the others have none (key 0). Stand-ins are never chained, so each
+/// skipped row is within `cos` of a row that is searched whenever its image is.
+fn stand_in_keys(
+    point: &TriangulatedPoint,
+    references: &ReferenceSet,
+    features: &FeatureSet,
+    cos: f32,
+    keys: &mut Vec<u32>,
+) -> Result<(), BuildError> {
+    keys.clear();
+    keys.resize(point.observations.len(), 0);
+    if cos <= 0.0 {
+        return Ok(());
+    }
+    let dim = features.dim;
+    let row = |(image, kp): (u32, u32)| {
+        let name = || {
+            references
+                .images
+                .get(image as usize)
+                .map_or_else(|| format!("image {image}"), |r| r.name.clone())
+        };
+        let f = features
+            .images
+            .get(image as usize)
+            .ok_or(BuildError::TooMany {
+                what: "image index of an observation",
+                count: image as usize,
+            })?;
+        let k = kp as usize;
+        f.descriptors
+            .get(k * dim..(k + 1) * dim)
+            .ok_or_else(|| BuildError::FeatureShape {
+                name: name(),
+                what: "keypoint index of an observation",
+                got: k,
+                expected: f.keypoints.len(),
+            })
+    };
+    let mut searched: Vec<(u32, &[f32])> = Vec::with_capacity(point.observations.len());
+    for (key, &observation) in keys.iter_mut().zip(&point.observations) {
+        let descriptor = row(observation)?;
+        let best = searched
+            .iter()
+            .map(|&(image, other)| (image, dot(descriptor, other)))
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        match best {
+            Some((image, similarity)) if similarity >= cos => *key = image + 1,
+            _ => searched.push((observation.0, descriptor)),
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -275,6 +368,14 @@ mod tests {
         }
     }
 
+    fn settings(encoding: DescriptorEncoding, stand_in_cos: f32) -> AssembleSettings {
+        AssembleSettings {
+            encoding,
+            max_pca_dim: 1024,
+            stand_in_cos,
+        }
+    }
+
     fn identity() -> BuildParams {
         BuildParams {
             model_name: "m.onnx:0".into(),
@@ -310,8 +411,7 @@ mod tests {
             &features(3),
             &points,
             &identity(),
-            DescriptorEncoding::F16,
-            1024,
+            &settings(DescriptorEncoding::F16, 0.0),
         )
         .unwrap();
         data.validate().unwrap();
@@ -324,6 +424,47 @@ mod tests {
         // PCA: 3 references give at most 2 directions.
         assert_eq!(data.params.reduced_global_dim, 2);
         assert_eq!(data.global_descriptors.len(), 6);
+    }
+
+    #[test]
+    fn a_near_duplicate_observation_names_its_stand_in_and_follows_the_searched_rows() {
+        // Keypoints 0, 1, 2 have descriptors [1, 0], [0, 1], [-0.6, 0.8] in every image.
+        let points = vec![
+            point(vec![(0, 0), (1, 0), (2, 1)]),
+            point(vec![(1, 1), (2, 2)]),
+        ];
+        let build = |cos| {
+            assemble_map(
+                &references(3),
+                &features(3),
+                &points,
+                &identity(),
+                &settings(DescriptorEncoding::F16, cos),
+            )
+            .unwrap()
+        };
+        let data = build(0.9);
+        data.validate().unwrap();
+        // Image 1: point 0's row duplicates image 0's (cosine 1), so point 1's row comes first.
+        assert_eq!((data.images[1].obs_start, data.images[1].obs_end), (1, 3));
+        assert_eq!(&data.obs_point[1..3], &[1, 0]);
+        assert_eq!(&data.obs_stand_in[1..3], &[NO_STAND_IN, 0]);
+        assert_eq!(data.obs_xy[1], [2.0, 2.0]);
+        // Cosines 0 and 0.8 are below 0.9: every other row is searched.
+        assert_eq!(
+            data.obs_stand_in
+                .iter()
+                .filter(|&&s| s != NO_STAND_IN)
+                .count(),
+            1
+        );
+        // At 0.75, image 1's row of point 1 stands in for image 2's.
+        let looser = build(0.75);
+        assert_eq!(&looser.obs_stand_in[3..5], &[NO_STAND_IN, 1]);
+        // 0 turns stand-ins off and keeps keypoint order.
+        let off = build(0.0);
+        assert!(off.obs_stand_in.is_empty());
+        assert_eq!(&off.obs_point[1..3], &[0, 1]);
     }
 
     #[test]
@@ -341,8 +482,7 @@ mod tests {
             &features(2),
             &points,
             &identity(),
-            DescriptorEncoding::I8,
-            8,
+            &settings(DescriptorEncoding::I8, 0.0),
         )
         .unwrap();
         map.validate().unwrap();
@@ -359,8 +499,7 @@ mod tests {
             &f,
             &[],
             &identity(),
-            DescriptorEncoding::F16,
-            8,
+            &settings(DescriptorEncoding::F16, 0.0),
         )
         .unwrap_err();
         assert!(e.to_string().contains("--global-model"), "{e}");
@@ -373,8 +512,7 @@ mod tests {
             &features(1),
             &[],
             &identity(),
-            DescriptorEncoding::F16,
-            8,
+            &settings(DescriptorEncoding::F16, 0.0),
         )
         .unwrap_err();
         assert!(e.to_string().contains("PCA"), "{e}");

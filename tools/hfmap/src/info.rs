@@ -3,6 +3,7 @@
 use std::fmt::Write as _;
 
 use hfloc_map::MapView;
+use hfloc_map::map::NO_STAND_IN;
 
 use crate::report::BuildReport;
 
@@ -86,6 +87,14 @@ pub fn render_info(
         out,
         "mean track length        {:.2}",
         stats.mean_track_length
+    );
+    let stand_ins = map.obs_stand_ins();
+    let with_stand_in = stand_ins.iter().filter(|&&s| s != NO_STAND_IN).count();
+    let _ = writeln!(
+        out,
+        "stand-ins                {} ({with_stand_in} observations have a near-duplicate in another image; a place of every image searches {} rows)",
+        if stand_ins.is_empty() { "none" } else { "yes" },
+        stats.n_observations - with_stand_in
     );
     let extracted: Option<usize> = report
         .filter(|r| r.images.len() == stats.n_images)

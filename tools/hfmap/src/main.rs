@@ -9,7 +9,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use hfloc_map::map::DescriptorEncoding;
 use hfloc_map::{Map, OpenOptions};
 use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, ModelArgs};
-use hfmap::assemble::MAX_PCA_DIM;
+use hfmap::assemble::{AssembleSettings, DEFAULT_STAND_IN_COS, MAX_PCA_DIM};
 use hfmap::info::render_info;
 use hfmap::input::SceneSource;
 use hfmap::pairs::PairParams;
@@ -110,6 +110,11 @@ struct BuildArgs {
     /// Largest PCA dimension of the global descriptor (also capped at references − 1).
     #[arg(long, default_value_t = MAX_PCA_DIM)]
     pca_dim: usize,
+    /// Smallest descriptor cosine at which an observation of a point stands in for another
+    /// of the same point in matching (the other row is skipped in places that hold both
+    /// images); 0 (the default): every row is searched. 0.9 makes matching 2.5x cheaper.
+    #[arg(long, default_value_t = DEFAULT_STAND_IN_COS)]
+    stand_in_cos: f32,
     /// No progress bar.
     #[arg(long)]
     no_progress: bool,
@@ -310,11 +315,14 @@ fn build_config(args: &BuildArgs) -> Result<BuildConfig> {
             min_angle_deg: args.min_angle,
             ..TriangulationParams::default()
         },
-        encoding: match args.descriptors {
-            Descriptors::F16 => DescriptorEncoding::F16,
-            Descriptors::I8 => DescriptorEncoding::I8,
+        assemble: AssembleSettings {
+            encoding: match args.descriptors {
+                Descriptors::F16 => DescriptorEncoding::F16,
+                Descriptors::I8 => DescriptorEncoding::I8,
+            },
+            max_pca_dim: args.pca_dim,
+            stand_in_cos: args.stand_in_cos,
         },
-        max_pca_dim: args.pca_dim,
         out: args.out.clone(),
         progress: !args.no_progress,
         dry_run: args.dry_run,

@@ -5,8 +5,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use hfloc_map::map::DescriptorEncoding;
-
+use crate::assemble::AssembleSettings;
 use crate::error::BuildError;
 use crate::input::{ReferenceSet, SceneSource, load_references};
 use crate::pairs::PairParams;
@@ -29,8 +28,7 @@ pub struct BuildConfig {
     pub pairs: PairParams,
     pub matching: MatchParams,
     pub triangulation: TriangulationParams,
-    pub encoding: DescriptorEncoding,
-    pub max_pca_dim: usize,
+    pub assemble: AssembleSettings,
     pub out: PathBuf,
     /// Draw a progress bar during extraction (indicatif hides it off a terminal anyway).
     pub progress: bool,
@@ -106,7 +104,15 @@ impl BuildConfig {
                 "the angle must be non-negative and the overlap in [0, 1]",
             );
         }
-        if self.max_pca_dim == 0 {
+        let stand_in_cos = self.assemble.stand_in_cos;
+        if !(0.0..=1.0).contains(&stand_in_cos) {
+            return bad(
+                "stand-in-cos",
+                stand_in_cos.to_string(),
+                "a cosine in [0, 1] (0: no stand-ins)",
+            );
+        }
+        if self.assemble.max_pca_dim == 0 {
             return bad(
                 "pca-dim",
                 "0".into(),
@@ -133,8 +139,7 @@ impl BuildConfig {
         ReduceSettings {
             extractor: &self.extractor,
             triangulation: &self.triangulation,
-            encoding: self.encoding,
-            max_pca_dim: self.max_pca_dim,
+            assemble: self.assemble,
             out: (!self.dry_run).then_some(self.out.as_path()),
             threads: self.threads,
         }

@@ -26,7 +26,7 @@ use hfloc_runtime::settings::ExtractorSettings;
 use serde::{Deserialize, Serialize};
 use xxhash_rust::xxh3::Xxh3Default;
 
-use crate::assemble::tool_version;
+use crate::assemble::{AssembleSettings, tool_version};
 use crate::error::BuildError;
 use crate::extract::{Extraction, FeatureSet, ImageFeatures};
 use crate::input::{ReferenceSet, SceneSource};
@@ -47,7 +47,7 @@ use crate::verify::{MatchParams, PairMatches};
 /// The run manifest's file name in a run folder.
 pub const MANIFEST: &str = "run.toml";
 /// Version of the run folder's layout and manifest.
-pub const RUN_FORMAT: u32 = 1;
+pub const RUN_FORMAT: u32 = 2;
 const FEATURES_DIR: &str = "features";
 const MATCHES_DIR: &str = "matches";
 const PAIRS_FILE: &str = "pairs.bin";
@@ -122,6 +122,8 @@ pub struct Manifest {
     /// `f16` or `i8`.
     pub descriptors: String,
     pub max_pca_dim: usize,
+    /// [`crate::assemble::AssembleSettings::stand_in_cos`].
+    pub stand_in_cos: f32,
     pub extractor: ExtractorEntry,
     pub pairs: PairParams,
     pub matching: MatchParams,
@@ -332,8 +334,9 @@ pub fn plan(
         images: references.images.len(),
         images_xxh3: hex(image_list_xxh3(&references, 0..references.images.len())),
         model_xxh3: hex(model_xxh3(&extractor)?),
-        descriptors: encoding_name(config.encoding).into(),
-        max_pca_dim: config.max_pca_dim,
+        descriptors: encoding_name(config.assemble.encoding).into(),
+        max_pca_dim: config.assemble.max_pca_dim,
+        stand_in_cos: config.assemble.stand_in_cos,
         extractor: ExtractorEntry::of(&extractor),
         pairs: config.pairs,
         matching: config.matching,
@@ -430,8 +433,11 @@ impl Run {
             pairs: manifest.pairs,
             matching: manifest.matching,
             triangulation: manifest.triangulation,
-            encoding,
-            max_pca_dim: manifest.max_pca_dim,
+            assemble: AssembleSettings {
+                encoding,
+                max_pca_dim: manifest.max_pca_dim,
+                stand_in_cos: manifest.stand_in_cos,
+            },
             out: manifest.out.clone(),
             progress: false,
             dry_run: false,

@@ -9,13 +9,12 @@ use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
-use hfloc_map::map::DescriptorEncoding;
 use hfloc_map::write_map;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use crate::assemble::{assemble_map, tool_version};
+use crate::assemble::{AssembleSettings, assemble_map, tool_version};
 use crate::error::BuildError;
 use crate::extract::{Extraction, FeatureSet, extract_all};
 use crate::geometry::{View, bearings};
@@ -239,8 +238,7 @@ pub fn match_stage(
 pub struct ReduceSettings<'a> {
     pub extractor: &'a ExtractorSettings,
     pub triangulation: &'a TriangulationParams,
-    pub encoding: DescriptorEncoding,
-    pub max_pca_dim: usize,
+    pub assemble: AssembleSettings,
     /// Where the map goes; `None` for a dry run (nothing written).
     pub out: Option<&'a Path>,
     /// Threads recorded in the report.
@@ -332,14 +330,7 @@ pub fn reduce_stage(
                 path: out.to_path_buf(),
                 source,
             })?;
-        let data = assemble_map(
-            references,
-            features,
-            &points,
-            &identity,
-            settings.encoding,
-            settings.max_pca_dim,
-        )?;
+        let data = assemble_map(references, features, &points, &identity, &settings.assemble)?;
         if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(parent).map_err(|e| BuildError::io(parent, e))?;
         }

@@ -43,8 +43,12 @@ pub const MAX_I8_DIM: usize = 131_072;
 /// f32 are 128 KiB, which stays in the L2 cache of the boards while every query group
 /// sweeps it.
 pub const DEFAULT_TILE_ROWS: usize = 256;
-/// Most row blocks one call searches: a place holds at most this many reference images.
-pub const MAX_ROW_BLOCKS: usize = crate::retrieval::MAX_PRIORS;
+/// Most row blocks one call searches: a place holds at most [`MAX_PRIORS`] reference
+/// images, each searched as one or a few runs of its rows (those whose near-duplicate
+/// stand-in is outside the place; `hfloc_runtime`'s localizer).
+///
+/// [`MAX_PRIORS`]: crate::retrieval::MAX_PRIORS
+pub const MAX_ROW_BLOCKS: usize = 64;
 /// Symmetric quantisation range of the i8 query.
 const I8_LEVELS: f32 = 127.0;
 

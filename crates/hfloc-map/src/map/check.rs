@@ -23,6 +23,7 @@ pub(crate) struct MapShape<'a> {
     pub point_image_offsets: &'a [u32],
     pub point_image_indices: &'a [u32],
     pub obs_point: &'a [u32],
+    pub obs_stand_in: &'a [u32],
     pub obs_xy_len: usize,
     pub obs_desc_len: usize,
     /// `Some(scale)` for int8 descriptors.
@@ -110,6 +111,14 @@ pub(crate) fn check_shape(
         shape.obs_desc_len,
         "n_obs × D",
     )?;
+    if !shape.obs_stand_in.is_empty() {
+        lengths(
+            "obs_stand_in",
+            n_obs as u64,
+            shape.obs_stand_in.len(),
+            "empty, or one entry per observation",
+        )?;
+    }
     lengths(
         "point_image_offsets",
         shape.n_points as u64 + 1,
@@ -162,6 +171,9 @@ pub(crate) fn check_shape(
                 len: n_obs as u64,
             });
         }
+        if let Some(stand_ins) = shape.obs_stand_in.get(start as usize..end as usize) {
+            check_stand_ins(stand_ins, image, start, shape.n_images)?;
+        }
         expected_start = u64::from(end);
     }
     lengths(
@@ -195,6 +207,51 @@ pub(crate) fn check_shape(
     }
 
     check_point_images(shape)
+}
+
+/// Checks one image's stand-in images: each [`NO_STAND_IN`](super::NO_STAND_IN) or another
+/// existing image, rows without a stand-in first, then by ascending stand-in image (the order
+/// the matcher's contiguous runs rely on).
+fn check_stand_ins(
+    stand_ins: &[u32],
+    image: usize,
+    start: u32,
+    n_images: usize,
+) -> Result<(), MapError> {
+    // NO_STAND_IN (u32::MAX) sorts first: the key wraps it to 0 and shifts every image up by 1.
+    let key = |v: u32| u64::from(v.wrapping_add(1));
+    for (offset, &value) in stand_ins.iter().enumerate() {
+        let position = u64::from(start) + offset as u64;
+        if offset > 0 && key(stand_ins[offset - 1]) > key(value) {
+            return Err(MapError::NotSorted {
+                array: "obs_stand_in",
+                order: "rows without a stand-in first, then ascending, within each image",
+                position,
+                previous: u64::from(stand_ins[offset - 1]),
+                value: u64::from(value),
+            });
+        }
+        if value == super::NO_STAND_IN {
+            continue;
+        }
+        if value as usize >= n_images {
+            return Err(MapError::IndexOutOfRange {
+                array: "obs_stand_in",
+                position,
+                index: u64::from(value),
+                target: "images",
+                len: n_images as u64,
+            });
+        }
+        if value as usize == image {
+            return Err(MapError::InvalidData {
+                what: format!(
+                    "observation {position} of image {image} names its own image as its stand-in"
+                ),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Checks the point → images CSR: offsets start at 0, never decrease, end at the index count;

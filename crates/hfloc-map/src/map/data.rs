@@ -187,6 +187,8 @@ impl ObsDescriptors {
 /// - images' `obs_start..obs_end` ranges tile `0..obs_point.len()` contiguously, in image order;
 /// - `obs_xy.len() == obs_point.len()`, descriptors hold `n_obs × local_desc_dim` components;
 /// - `obs_point[j] < points_xyz.len()`;
+/// - `obs_stand_in` is empty or has one entry per observation, each [`NO_STAND_IN`] or another
+///   image's index, ordered within each image (`NO_STAND_IN` first, then ascending);
 /// - `point_image_offsets` is a CSR index (`n_points + 1` entries, starting at 0, non-decreasing,
 ///   ending at `point_image_indices.len()`), each point's images strictly ascending and
 ///   `< images.len()`;
@@ -208,10 +210,20 @@ pub struct MapData {
     pub point_image_indices: Vec<u32>,
     /// 3D point of each observation.
     pub obs_point: Vec<u32>,
+    /// For each observation, the image whose observation of the same point stands in for it
+    /// in matching (their descriptors are near-duplicates), or [`NO_STAND_IN`]; empty when
+    /// the map was built without stand-ins. The matcher skips a row whose stand-in image is
+    /// in the place it searches, so each point is searched about once per place, not once per
+    /// image. Within an image, rows without a stand-in come first, then the others by stand-in
+    /// image, so every searched subset is a few contiguous runs.
+    pub obs_stand_in: Vec<u32>,
     /// Keypoint position of each observation, in pixels of the image's camera.
     pub obs_xy: Vec<[f32; 2]>,
     pub obs_desc: ObsDescriptors,
 }
+
+/// [`MapData::obs_stand_in`] of a row that is always searched.
+pub const NO_STAND_IN: u32 = u32::MAX;
 
 /// Largest payload the format can address: rkyv's relative pointers are 32-bit signed here
 /// (`pointer_width_32`, chosen so 32-bit ARM boards read the same files).
@@ -233,6 +245,7 @@ impl MapData {
             point_image_offsets: &self.point_image_offsets,
             point_image_indices: &self.point_image_indices,
             obs_point: &self.obs_point,
+            obs_stand_in: &self.obs_stand_in,
             obs_xy_len: self.obs_xy.len(),
             obs_desc_len: self.obs_desc.len(),
             i8_scale: match &self.obs_desc {
@@ -300,7 +313,8 @@ impl MapData {
     }
 
     /// Each observation (image `i`, point `p`) must appear as `i` in `p`'s image list, so the
-    /// covisibility graph built from the CSR agrees with the per-image observations.
+    /// covisibility graph built from the CSR agrees with the per-image observations, and so
+    /// must its stand-in image (which observes the same point).
     fn check_observations_in_point_images(&self) -> Result<(), MapError> {
         for (image_index, image) in self.images.iter().enumerate() {
             let range = image.obs_start as usize..image.obs_end as usize;
@@ -308,11 +322,21 @@ impl MapData {
                 let p = point as usize;
                 let list = &self.point_image_indices[self.point_image_offsets[p] as usize
                     ..self.point_image_offsets[p + 1] as usize];
+                let row = image.obs_start as usize + offset;
                 if list.binary_search(&(image_index as u32)).is_err() {
                     return Err(MapError::InvalidData {
                         what: format!(
-                            "observation {} (image {image_index}) sees point {point}, but point {point}'s image list does not contain image {image_index}",
-                            image.obs_start as usize + offset
+                            "observation {row} (image {image_index}) sees point {point}, but point {point}'s image list does not contain image {image_index}",
+                        ),
+                    });
+                }
+                if let Some(&stand_in) = self.obs_stand_in.get(row)
+                    && stand_in != NO_STAND_IN
+                    && list.binary_search(&stand_in).is_err()
+                {
+                    return Err(MapError::InvalidData {
+                        what: format!(
+                            "observation {row} (image {image_index}) has image {stand_in} as stand-in, which does not see its point {point}"
                         ),
                     });
                 }

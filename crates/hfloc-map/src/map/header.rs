@@ -19,8 +19,8 @@ use super::MapError;
 pub const MAGIC: [u8; 8] = *b"HFLOCMAP";
 /// The only format version this build reads and writes. 2 records every extractor setting
 /// (both models' input sizes and hashes, the detector); 3 adds the exposure normalisation to
-/// the detector's. An older map must be rebuilt.
-pub const FORMAT_VERSION: u32 = 3;
+/// the detector's; 4 the observations' stand-in images. An older map must be rebuilt.
+pub const FORMAT_VERSION: u32 = 4;
 /// Header flags this build understands (none yet).
 pub const KNOWN_FLAGS: u32 = 0;
 /// Header size; also where the payload starts.

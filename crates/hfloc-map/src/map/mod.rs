@@ -17,7 +17,7 @@ pub use crate::atomic::temp_file_prefix;
 pub use data::{
     ArchivedBuildParams, ArchivedDetectorParams, ArchivedMapCamera, ArchivedMapData,
     ArchivedMapImage, ArchivedObsDescriptors, AsF16Bits, BuildParams, DescriptorEncoding,
-    DetectorParams, MAX_PAYLOAD_LEN, MapCamera, MapData, MapImage, ObsDescriptors,
+    DetectorParams, MAX_PAYLOAD_LEN, MapCamera, MapData, MapImage, NO_STAND_IN, ObsDescriptors,
 };
 pub use error::MapError;
 pub use header::Header;

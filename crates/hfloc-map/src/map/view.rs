@@ -216,6 +216,9 @@ pub struct ObservationsView<'a> {
     /// Index of the first observation in the map-wide observation arrays.
     pub first: u32,
     pub points: &'a [u32],
+    /// Each row's stand-in image ([`crate::map::MapData::obs_stand_in`]); empty when the map
+    /// has none, so every row is searched.
+    pub stand_ins: &'a [u32],
     pub xy: &'a [[f32; 2]],
     pub desc: DescriptorRows<'a>,
     /// Components per descriptor row (`D`).
@@ -418,6 +421,7 @@ impl<'a> MapView<'a> {
             point_image_offsets: self.point_image_offsets(),
             point_image_indices: self.point_image_indices(),
             obs_point: self.obs_points(),
+            obs_stand_in: self.obs_stand_ins(),
             obs_xy_len: d.obs_xy.len(),
             obs_desc_len: self.obs_descriptors().len(),
             i8_scale: match &d.obs_desc {
@@ -534,6 +538,12 @@ impl<'a> MapView<'a> {
         native::u32s(self.data.obs_point.as_slice())
     }
 
+    /// Stand-in image of every observation ([`crate::map::MapData::obs_stand_in`]); empty
+    /// when the map has none.
+    pub fn obs_stand_ins(&self) -> &'a [u32] {
+        native::u32s(self.data.obs_stand_in.as_slice())
+    }
+
     /// Keypoint of every observation.
     pub fn obs_xy(&self) -> &'a [[f32; 2]] {
         native::f32x2s(self.data.obs_xy.as_slice())
@@ -569,8 +579,14 @@ impl<'a> MapView<'a> {
                 scale,
             },
         };
+        let stand_ins = self.obs_stand_ins();
         Some(ObservationsView {
             first: u32::try_from(range.start).ok()?,
+            stand_ins: if stand_ins.is_empty() {
+                stand_ins
+            } else {
+                stand_ins.get(range.clone())?
+            },
             points: self.obs_points().get(range.clone())?,
             xy: self.obs_xy().get(range)?,
             desc,

@@ -12,6 +12,7 @@ use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, ModelArgs};
 use super::dark::DarkParams;
 use super::night::NightParams;
 use super::{Condition, Degradations, EvalConfig, find_scenes, run_eval};
+use crate::assemble::DEFAULT_STAND_IN_COS;
 
 /// The parameters of the degraded conditions, shared by `hfmap eval` and `hfmap degrade`.
 #[derive(Debug, Clone, Args)]
@@ -98,6 +99,9 @@ pub struct EvalArgs {
     /// Worker threads of the map build; default: every core.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Stand-in cosine of the maps it builds (`hfmap build --stand-in-cos`; 0: none).
+    #[arg(long, default_value_t = DEFAULT_STAND_IN_COS)]
+    pub stand_in_cos: f32,
     /// Prior frames retrieved per query.
     #[arg(long, default_value_t = LocalizerConfig::default().num_priors)]
     pub num_priors: usize,
@@ -149,6 +153,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         build_threads: args
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+        stand_in_cos: args.stand_in_cos,
         localizer: LocalizerConfig {
             num_priors: args.num_priors,
             ransac: PnpRansacConfig {

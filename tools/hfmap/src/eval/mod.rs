@@ -30,7 +30,7 @@ use hfloc_net::{FeatureExtractor, GrayImage, load_gray};
 use hfloc_runtime::localizer::{Localization, LocalizeStatus, Localizer, LocalizerConfig};
 use image::RgbImage;
 
-use crate::assemble::MAX_PCA_DIM;
+use crate::assemble::{AssembleSettings, MAX_PCA_DIM};
 use crate::input::SceneSource;
 use crate::pairs::PairParams;
 use crate::pipeline::{BuildConfig, build_map};
@@ -60,6 +60,8 @@ pub struct EvalConfig {
     pub inference_threads: usize,
     /// Worker threads of the map build.
     pub build_threads: usize,
+    /// Stand-in cosine of the maps it builds ([`AssembleSettings::stand_in_cos`]).
+    pub stand_in_cos: f32,
     pub localizer: LocalizerConfig,
     pub conditions: Vec<Condition>,
     /// Parameters of the degraded conditions.
@@ -207,8 +209,11 @@ impl EvalConfig {
             pairs: PairParams::default(),
             matching: MatchParams::default(),
             triangulation: TriangulationParams::default(),
-            encoding: DescriptorEncoding::F16,
-            max_pca_dim: MAX_PCA_DIM,
+            assemble: AssembleSettings {
+                encoding: DescriptorEncoding::F16,
+                max_pca_dim: MAX_PCA_DIM,
+                stand_in_cos: self.stand_in_cos,
+            },
             out: out.clone(),
             progress: false,
             dry_run: false,

@@ -142,7 +142,8 @@ fn in_scope() -> bool {
 /// (`TRACT_KEPT_PACK_BYTES`, 64 MiB by default), which hold each matrix product's packed
 /// input between runs to spare the next run an allocation: the pool makes that allocation
 /// cheap and already resident, so they would only hold memory. An explicit
-/// `TRACT_KEPT_PACK_BYTES` in the environment still wins.
+/// `TRACT_KEPT_PACK_BYTES` in the environment still wins. And it keeps large system blocks in
+/// mappings of their own ([`keep_large_blocks_mapped`]).
 pub fn reserve(bytes: usize) -> bool {
     let mut region = lock();
     if BASE.load(Ordering::Acquire) != 0 {
@@ -166,7 +167,22 @@ pub fn reserve(bytes: usize) -> bool {
     BASE.store(base.as_ptr() as usize, Ordering::Release);
     drop(region);
     let _ = tract_onnx::tract_core::knobs::set_config_global("TRACT_KEPT_PACK_BYTES", "0");
+    keep_large_blocks_mapped();
     true
+}
+
+/// glibc serves a block of 128 KiB or more from a mapping of its own, which goes back to the
+/// kernel when freed, but the first such free raises that threshold to the block's size (up
+/// to 32 MiB): from then on blocks of that size come from the heap, which keeps them resident
+/// once freed, below whatever is still live above them. Model loading and image decoding free
+/// such blocks (2.5 MiB of the heap at 640x480, BENCHMARKS.md "Memory"). Fixing the threshold
+/// at glibc's default keeps every large block mapped; the frame itself allocates in the region.
+fn keep_large_blocks_mapped() {
+    #[cfg(target_env = "gnu")]
+    // SAFETY: `mallopt` only sets glibc's tunable; 128 KiB is its documented default.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 128 << 10);
+    }
 }
 
 /// Hands the system allocator's free memory back to the kernel: model loading and tract's

@@ -239,6 +239,12 @@ impl Model {
         let options = RunOptions {
             executor: (config.threads > 1)
                 .then(|| tract_linalg::multithread::Executor::multithread(config.threads)),
+            // tract's default order ("opt_ram") runs next whichever node lacks the fewest
+            // constants, which walks the bands of a banded block breadth-first: every band's
+            // expansion is alive at once (19.6 MiB of arena at 640x480). The plain order is a
+            // depth-first walk from the outputs through each node's inputs in turn, so each
+            // band runs start to end before the next: 10.1 MiB (BENCHMARKS.md, "Memory").
+            skip_order_opt_ram: true,
             ..RunOptions::default()
         };
         let plan: Plan = typed

@@ -3,7 +3,8 @@
 `SHIPPED` is the network in models/ (width 1.0, full 3x3 heads). `W075_SEPARABLE` is the one
 issue #13 chose by its cost in tract: the paper's width 0.75 with depthwise-separable 3x3 head
 convolutions, 1.86 G multiply-adds at 640x480 against 4.03 G; trained once, it was not shipped
-(MODEL.md, "Student v2"). `distill.train --student NAME` picks one; the checkpoint records the
+(MODEL.md, "Student v2"). `W075` is the same width with the shipped full heads (student v3).
+`distill.train --student NAME` picks one; the checkpoint records the
 configuration and `distill.export` builds the network from it.
 
 The only ImageNet MobileNetV2 reachable here is torchvision's width-1.0 checkpoint: every encoder
@@ -31,7 +32,10 @@ from hfnet import BN_EPS, HfNet, HfNetConfig  # noqa: E402
 SHIPPED = HfNetConfig(width=1.0, descriptor_dim=128, detector_hidden=128, clusters=8, global_dim=512)
 #: The cheaper candidate of issue #13: 0.5-0.8x the shipped student's time in tract.
 W075_SEPARABLE = dataclasses.replace(SHIPPED, width=0.75, separable_heads=True)
-STUDENTS = {"shipped": SHIPPED, "w075-sep": W075_SEPARABLE}
+#: The paper's width with the shipped full 3x3 heads: 0.52x the shipped student's time in tract at
+#: 640x480 against 0.47x for separable heads, whose local descriptors trained worse (MODEL.md).
+W075 = dataclasses.replace(SHIPPED, width=0.75)
+STUDENTS = {"shipped": SHIPPED, "w075": W075, "w075-sep": W075_SEPARABLE}
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

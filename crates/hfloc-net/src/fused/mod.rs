@@ -508,6 +508,10 @@ fn strided_conv(model: &TypedModel, outlet: OutletId, h_axis: usize) -> Option<S
 /// For one inference thread: a band's products are too small for tract to share between
 /// threads, so with two threads the banded student ran 8-15 % slower than whole tensors
 /// (BENCHMARKS.md), and [`crate::Model::load`] leaves several-thread models unbanded.
+///
+/// The row axis is followed where it keeps its position. On aarch64, tract's decluttering
+/// moves to channel-last inside each expansion's 1x1 convolution, so there only the stem
+/// (a full convolution) is banded so far (BENCHMARKS.md, "Memory while localizing").
 pub fn band_blocks(model: &mut TypedModel) -> TractResult<usize> {
     let mut banded = 0;
     for id in model.eval_order()? {

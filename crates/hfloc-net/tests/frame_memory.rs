@@ -16,12 +16,6 @@ static ALLOCATOR: FrameArena = FrameArena::new();
 /// tract's default plan order ran the bands breadth-first instead, every band's expansion alive
 /// at once (19.6 MiB at 640x480 against 10.1 MiB depth-first).
 #[test]
-#[cfg_attr(
-    target_arch = "aarch64",
-    ignore = "on aarch64 tract folds the switch to channel-last into each expansion's 1x1 \
-              convolution, which `band_blocks` does not yet follow: only the stem is banded there, \
-              and a frame holds layer 2's whole expansion (35.2 MiB at 640x480)"
-)]
 fn banded_blocks_run_band_after_band_so_a_frame_holds_under_half_the_largest_expansion() {
     let (height, width) = (480, 640);
     assert!(arena::reserve(256 << 20));

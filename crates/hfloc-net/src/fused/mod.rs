@@ -340,10 +340,12 @@ pub const BAND_BYTES: usize = 1 << 20;
 /// Blocks whose expanded activations are smaller than this stay whole.
 const BANDED_ABOVE_BYTES: usize = 2 << 20;
 
-/// A node that maps each row of its one data input to the same row of its output: a 1x1
-/// convolution (`EinSum` against constant 2-D weights) or a binary op against a constant that
-/// is broadcast along the rows (a bias, a clamp bound). Returns its data input.
-fn row_local_data_input(model: &TypedModel, node: &TypedNode, h_axis: usize) -> Option<OutletId> {
+/// A node that maps each row of its one data input to one row of its output: a 1x1
+/// convolution (`EinSum` against constant 2-D weights, which may also move the axes: on aarch64
+/// tract switches to channel-last inside the expansion) or a binary op against a constant that
+/// is broadcast along the rows (a bias, a clamp bound). For the row axis `in_h` of its data
+/// input, returns that input and the row axis of its output.
+fn row_local(model: &TypedModel, node: &TypedNode, in_h: usize) -> Option<(OutletId, usize)> {
     let konst = |o: &OutletId| model.outlet_fact(*o).ok().and_then(|f| f.konst.clone());
     let data: Vec<&OutletId> = node.inputs.iter().filter(|o| konst(o).is_none()).collect();
     let [data] = data[..] else { return None };
@@ -351,36 +353,66 @@ fn row_local_data_input(model: &TypedModel, node: &TypedNode, h_axis: usize) -> 
     if let Some(einsum) = node.op_as::<EinSum>() {
         // A 1x1 convolution: the rows pass straight through, the weights have no row axis.
         let slot = node.inputs.iter().position(|i| i == data)?;
-        let rows = einsum.axes.axis((InOut::In(slot), h_axis)).ok()?;
-        let through = rows.outputs.first().is_some_and(|o| o.len() == 1)
-            && rows
-                .inputs
-                .iter()
-                .enumerate()
-                .all(|(i, a)| i == slot || a.is_empty());
+        let rows = einsum.axes.axis((InOut::In(slot), in_h)).ok()?;
+        let out_h = match rows.outputs.first().map(|o| &o[..]) {
+            Some([out_h]) => *out_h,
+            _ => return None,
+        };
+        let through = rows
+            .inputs
+            .iter()
+            .enumerate()
+            .all(|(i, a)| i == slot || a.is_empty());
         let weights_2d = consts.into_iter().all(|k| k.rank() == 2);
-        return (through && weights_2d && node.inputs.len() == 2).then_some(*data);
+        return (through && weights_2d && node.inputs.len() == 2).then_some((*data, out_h));
     }
     if node.op_is::<TypedBinOp>() {
         let rank = model.outlet_fact(*data).ok()?.rank();
+        let out_rank = model.outlet_fact(OutletId::new(node.id, 0)).ok()?.rank();
         let broadcast_along_rows = consts.into_iter().all(|k| {
             // Constants align to the data's trailing axes.
-            let axis = (h_axis + k.rank()).checked_sub(rank);
+            let axis = (in_h + k.rank()).checked_sub(rank);
             axis.is_none_or(|a| k.shape()[a] == 1)
         });
-        return broadcast_along_rows.then_some(*data);
+        // The output aligns to the data's trailing axes too.
+        let out_h = (in_h + out_rank).checked_sub(rank)?;
+        return broadcast_along_rows.then_some((*data, out_h));
     }
     None
 }
 
-/// The single successor of `outlet` if it is row-local and `outlet` feeds nothing else.
+/// The data input of row-local `node` and that input's row axis, for the row axis `out_h` of
+/// the node's output.
+fn row_local_input(
+    model: &TypedModel,
+    node: &TypedNode,
+    out_h: usize,
+) -> Option<(OutletId, usize)> {
+    let rank = node
+        .inputs
+        .iter()
+        .filter_map(|o| model.outlet_fact(*o).ok())
+        .map(|f| f.rank())
+        .max()?;
+    (0..rank).find_map(|in_h| {
+        row_local(model, node, in_h)
+            .filter(|&(_, o)| o == out_h)
+            .map(|(data, _)| (data, in_h))
+    })
+}
+
+/// The single successor of `outlet` and its output's row axis, if it is row-local for the row
+/// axis `h_axis` of `outlet` and `outlet` feeds nothing else.
 fn single_row_local_successor(
     model: &TypedModel,
     outlet: OutletId,
     h_axis: usize,
-) -> Option<usize> {
+) -> Option<(usize, usize)> {
     let node = sole_consumer(model, outlet)?;
-    (row_local_data_input(model, node, h_axis) == Some(outlet)).then_some(node.id)
+    match row_local(model, node, h_axis) {
+        Some((data, out_h)) if data == outlet => Some((node.id, out_h)),
+        _ => None,
+    }
 }
 
 /// One MobileNetV2 block around a fused depthwise node: the row-local nodes that expand its
@@ -389,6 +421,8 @@ fn single_row_local_successor(
 struct Block {
     /// Data input of the first expanding node (of `strided` where there is one).
     input: OutletId,
+    /// The row axis of `input`.
+    in_h_axis: usize,
     /// A full 3x3 convolution before the expansion (the network's stem), banded with its own
     /// halo of input rows.
     strided: Option<StridedConv>,
@@ -402,14 +436,16 @@ struct Block {
 fn block_around(model: &TypedModel, depthwise: usize, h_axis: usize) -> Option<Block> {
     let mut expand = Vec::new();
     let mut input = model.node(depthwise).inputs[0];
+    let mut in_h_axis = h_axis;
     loop {
         let producer = model.node(input.node);
         let single_use = sole_consumer(model, input).is_some();
         let same_rank = |o: OutletId| model.outlet_fact(o).map(|f| f.rank()).ok();
-        match row_local_data_input(model, producer, h_axis) {
-            Some(data) if single_use && same_rank(data) == same_rank(input) => {
+        match row_local_input(model, producer, in_h_axis) {
+            Some((data, data_h)) if single_use && same_rank(data) == same_rank(input) => {
                 expand.insert(0, producer.id);
                 input = data;
+                in_h_axis = data_h;
                 // The expansion starts at its 1x1 convolution; what feeds it is the previous
                 // block's.
                 if producer.op_is::<EinSum>() {
@@ -421,33 +457,29 @@ fn block_around(model: &TypedModel, depthwise: usize, h_axis: usize) -> Option<B
     }
     let mut strided = None;
     if !expand.iter().any(|id| model.node(*id).op_is::<EinSum>()) {
-        let conv = strided_conv(model, input, h_axis)?;
+        let conv = strided_conv(model, input, in_h_axis)?;
         input = model.node(conv.node).inputs[0];
         strided = Some(conv);
     }
     let mut project = Vec::new();
     let mut last = OutletId::new(depthwise, 0);
-    // The projection may drop the batch axis (`NIHW,OI->OHW`): the row axis moves with it.
+    // The projection may move the row axis (`NIHW,OI->OHW` drops the batch axis; on aarch64
+    // it goes back to channel-first): it is followed through each node.
     let mut out_h_axis = h_axis;
-    while let Some(next) = single_row_local_successor(model, last, out_h_axis) {
+    while let Some((next, axis)) = single_row_local_successor(model, last, out_h_axis) {
         let next_out = OutletId::new(next, 0);
         // The next block's expansion is row-local too: the projection ends before a second
         // 1x1 convolution.
         let second_conv = model.node(next).op_is::<EinSum>()
             && project.iter().any(|id| model.node(*id).op_is::<EinSum>());
-        let (from, to) = (
-            model.outlet_fact(last).ok()?,
-            model.outlet_fact(next_out).ok()?,
-        );
-        let (from, to) = (from.shape.as_concrete()?, to.shape.as_concrete()?);
-        let axis = if to.len() == from.len() {
-            out_h_axis
-        } else if to.len() + 1 == from.len() && from[0] == 1 && out_h_axis > 0 {
-            out_h_axis - 1
-        } else {
-            break;
+        let rows = |o: OutletId, axis: usize| {
+            let fact = model.outlet_fact(o).ok()?;
+            fact.shape.as_concrete()?.get(axis).copied()
         };
-        if second_conv || to.get(axis) != from.get(out_h_axis) {
+        if second_conv
+            || rows(next_out, axis).is_none()
+            || rows(next_out, axis) != rows(last, out_h_axis)
+        {
             break;
         }
         project.push(next);
@@ -456,6 +488,7 @@ fn block_around(model: &TypedModel, depthwise: usize, h_axis: usize) -> Option<B
     }
     Some(Block {
         input,
+        in_h_axis,
         strided,
         expand,
         depthwise,
@@ -509,9 +542,8 @@ fn strided_conv(model: &TypedModel, outlet: OutletId, h_axis: usize) -> Option<S
 /// threads, so with two threads the banded student ran 8-15 % slower than whole tensors
 /// (BENCHMARKS.md), and [`crate::Model::load`] leaves several-thread models unbanded.
 ///
-/// The row axis is followed where it keeps its position. On aarch64, tract's decluttering
-/// moves to channel-last inside each expansion's 1x1 convolution, so there only the stem
-/// (a full convolution) is banded so far (BENCHMARKS.md, "Memory while localizing").
+/// The row axis is followed through every node of a block: on aarch64 tract's decluttering
+/// moves to channel-last inside each expansion's 1x1 convolution and back in its projection.
 pub fn band_blocks(model: &mut TypedModel) -> TractResult<usize> {
     let mut banded = 0;
     for id in model.eval_order()? {
@@ -543,7 +575,7 @@ pub fn band_blocks(model: &mut TypedModel) -> TractResult<usize> {
             let mut wire = match &block.strided {
                 None => patch.wire_node(
                     format!("{tag}.rows"),
-                    Slice::new(h_axis, first, end),
+                    Slice::new(block.in_h_axis, first, end),
                     &[input],
                 )?[0],
                 Some(conv) => {
@@ -560,7 +592,7 @@ pub fn band_blocks(model: &mut TypedModel) -> TractResult<usize> {
                         PaddingSpec::Explicit(tvec![conv_top, 1], tvec![bottom, 1]);
                     let rows = patch.wire_node(
                         format!("{tag}.rows"),
-                        Slice::new(h_axis, conv_first, conv_end),
+                        Slice::new(block.in_h_axis, conv_first, conv_end),
                         &[input],
                     )?[0];
                     let mut inputs = tvec![rows];

@@ -1,22 +1,31 @@
 #!/usr/bin/env bash
 # Installs what hfloc's build needs on a fresh Debian machine (the demo needs nothing more);
 # with --tests also the Python model tooling, the CI test models the test suite runs, and
-# Slurm (slurm-wlm, munge) for the sharded-build test under a real scheduler.
+# Slurm (slurm-wlm, munge) for the sharded-build test under a real scheduler; with --aarch64
+# the cross toolchain, qemu-user and the Rust target for the emulated device tests.
 # Idempotent: a second run only checks.
 #
-#   bash tools/setup.sh           # build prerequisites (tools/demo.sh)
-#   bash tools/setup.sh --tests   # and Python + test models + Slurm (tools/test.sh)
+#   bash tools/setup.sh             # build prerequisites (tools/demo.sh)
+#   bash tools/setup.sh --tests     # and Python + test models + Slurm (tools/test.sh)
+#   bash tools/setup.sh --aarch64   # and the aarch64 cross build under qemu (tools/test-aarch64.sh)
 set -euo pipefail
 tests=0
+aarch64=0
 case "${1:-}" in
   --tests) tests=1 ;;
+  --aarch64) aarch64=1 ;;
   "") ;;
-  *) printf '[setup] unknown argument %s (only --tests)\n' "$1" >&2; exit 2 ;;
+  *) printf '[setup] unknown argument %s (--tests or --aarch64)\n' "$1" >&2; exit 2 ;;
 esac
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
 
 log() { printf '[setup] %s\n' "$*" >&2; }
+# Whether every named command is on PATH (`command -v a b` succeeds when any one is).
+have_all() {
+  local c
+  for c in "$@"; do command -v "$c" >/dev/null 2>&1 || return 1; done
+}
 
 command -v cargo >/dev/null || { log "cargo not found: install Rust (rustup) first"; exit 1; }
 # rustfmt for the formatting check in tools/test.sh (rustup's minimal profile leaves it out).
@@ -36,7 +45,7 @@ fi
 if [ "$tests" = 1 ]; then
   # A one-node Slurm for the scheduler test (tests/tests/slurm.rs, tools/cluster/): Debian's
   # slurm-wlm and munge. Test for the very binaries the test starts.
-  if ! command -v slurmctld slurmd sbatch squeue munged >/dev/null 2>&1; then
+  if ! have_all slurmctld slurmd sbatch squeue munged; then
     log "installing slurm-wlm and munge (the Slurm test's one-node cluster)"
     export DEBIAN_FRONTEND=noninteractive
     apt-get update -qq && apt-get install -y -qq slurm-wlm munge >/dev/null
@@ -58,6 +67,23 @@ if [ "$tests" = 1 ]; then
     log "exporting the HF-Net test models to $test_models"
     .venv/bin/python tools/model/export_test_model.py --seed 0 --height 240 --width 320 \
       "${calib[@]}" --out "$test_models"
+  fi
+fi
+if [ "$aarch64" = 1 ]; then
+  # Test for the very files the cross build and the emulated tests load: the linker, the
+  # target's C runtime and libc it links against (libc6-dev-arm64-cross), the dynamic loader
+  # qemu finds under the sysroot (libc6-arm64-cross) and qemu itself.
+  sysroot=/usr/aarch64-linux-gnu
+  if ! have_all aarch64-linux-gnu-gcc qemu-aarch64 \
+    || [ ! -e "$sysroot/lib/crt1.o" ] || [ ! -e "$sysroot/lib/libc.so" ] \
+    || [ ! -e "$sysroot/lib/ld-linux-aarch64.so.1" ]; then
+    log "installing gcc-aarch64-linux-gnu, libc6-dev-arm64-cross and qemu-user"
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq && apt-get install -y -qq gcc-aarch64-linux-gnu libc6-dev-arm64-cross qemu-user >/dev/null
+  fi
+  if ! rustup target list --installed | grep -qx aarch64-unknown-linux-gnu; then
+    log "adding the Rust target aarch64-unknown-linux-gnu"
+    rustup target add aarch64-unknown-linux-gnu
   fi
 fi
 log "ready"

@@ -1,26 +1,16 @@
 #!/usr/bin/env bash
 # The device crates' tests built for aarch64 and run under qemu-aarch64 (user-mode emulation),
 # so the ARM-only code paths run in CI: tract's NEON kernels and our own aarch64 kernels. hfmap
-# and the benches are host tools (plotting, rayon) and stay out. Installs the cross toolchain,
-# qemu-user and the Rust target when they are missing; expects tools/test.sh to have run (it
-# creates the venv and the test models the tests read).
+# and the benches are host tools (plotting, rayon) and stay out. `tools/setup.sh --aarch64`
+# installs the cross toolchain, qemu-user and the Rust target when they are missing; expects
+# tools/test.sh to have run (it creates the venv and the test models the tests read).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cd "$root"
-log() { printf '[test-aarch64] %s\n' "$*" >&2; }
 target=aarch64-unknown-linux-gnu
 sysroot=/usr/aarch64-linux-gnu
 
-if ! command -v aarch64-linux-gnu-gcc >/dev/null || ! command -v qemu-aarch64 >/dev/null \
-  || [ ! -d "$sysroot/include" ]; then
-  log "installing gcc-aarch64-linux-gnu, libc6-dev-arm64-cross and qemu-user"
-  export DEBIAN_FRONTEND=noninteractive
-  apt-get update -qq && apt-get install -y -qq gcc-aarch64-linux-gnu libc6-dev-arm64-cross qemu-user >/dev/null
-fi
-if ! rustup target list --installed | grep -qx "$target"; then
-  log "adding the Rust target $target"
-  rustup target add "$target"
-fi
+bash tools/setup.sh --aarch64
 
 runner="qemu-aarch64 -L $sysroot"
 export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="$runner"

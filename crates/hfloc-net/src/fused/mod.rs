@@ -476,10 +476,8 @@ fn block_around(model: &TypedModel, depthwise: usize, h_axis: usize) -> Option<B
             let fact = model.outlet_fact(o).ok()?;
             fact.shape.as_concrete()?.get(axis).copied()
         };
-        if second_conv
-            || rows(next_out, axis).is_none()
-            || rows(next_out, axis) != rows(last, out_h_axis)
-        {
+        let next_rows = rows(next_out, axis);
+        if second_conv || next_rows.is_none() || next_rows != rows(last, out_h_axis) {
             break;
         }
         project.push(next);

@@ -14,9 +14,11 @@ use crate::contract::OutputLayout;
 pub struct ModelConfig {
     pub height: usize,
     pub width: usize,
-    /// Threads for tract's matrix products; 1 keeps inference on the calling thread.
+    /// Threads for tract's matrix products and hfloc's int8 convolutions; 1 keeps inference on
+    /// the calling thread.
     pub threads: usize,
-    /// Run depthwise 3x3 convolutions and their ReLU6 as hfloc's fused operator, and (with one
+    /// Run depthwise 3x3 convolutions and their ReLU6 as hfloc's fused operator, an int8
+    /// network's convolutions (with AVX2 or VNNI) and casts on hfloc's kernels, and (with one
     /// thread) large MobileNetV2 blocks in bands of rows ([`crate::fused`]), instead of tract's
     /// generic operators on whole tensors. On by default; off measures and tests against
     /// tract's own.
@@ -201,13 +203,20 @@ impl Model {
             .map_err(load_err)?;
         if config.fuse_depthwise {
             let fused = crate::fused::fuse_depthwise(&mut typed).map_err(load_err)?;
+            let quantized =
+                crate::fused::fuse_quantized_convolutions(&mut typed).map_err(load_err)?;
+            let casts = crate::fused::fuse_casts(&mut typed).map_err(load_err)?;
+            let cast_depthwise =
+                crate::fused::fuse_depthwise_casts(&mut typed).map_err(load_err)?;
             let banded = if config.threads <= 1 {
                 crate::fused::band_blocks(&mut typed).map_err(load_err)?
             } else {
                 0
             };
             log::debug!(
-                "{}: {fused} depthwise convolutions fused, {banded} blocks banded",
+                "{}: {fused} depthwise convolutions fused, {quantized} int8 convolutions and \
+                 {casts} int8 casts on hfloc's kernels ({cast_depthwise} depthwise with \
+                 theirs), {banded} blocks banded",
                 path.display()
             );
         }

@@ -332,3 +332,124 @@ fn fused_depthwise_replaces_every_float_depthwise_convolution_and_keeps_the_outp
         }
     }
 }
+
+/// The shipped int8 student through tract alone, decluttered, optionally with every int8
+/// convolution and cast on hfloc's kernels (forced on any CPU, so a machine without VNNI runs
+/// the portable product), fed a ramp: the outputs and how many convolutions and casts moved.
+fn int8_student_outputs(
+    height: usize,
+    width: usize,
+    hfloc_kernels: bool,
+) -> (usize, usize, Vec<Vec<f32>>) {
+    use tract_onnx::prelude::*;
+    let path = root().join("models/hfnet-int8.onnx");
+    let mut model = tract_onnx::onnx().model_for_path(&path).unwrap();
+    model
+        .set_input_fact(0, f32::fact([1, 1, height, width]).into())
+        .unwrap();
+    for index in 0..model.output_outlets().unwrap().len() {
+        model
+            .set_output_fact(index, InferenceFact::default())
+            .unwrap();
+    }
+    let mut typed = model.into_typed().unwrap().into_decluttered().unwrap();
+    let (convolutions, casts) = if hfloc_kernels {
+        (
+            hfloc_net::fused::rewrite_quantized_convolutions(&mut typed).unwrap(),
+            hfloc_net::fused::fuse_casts(&mut typed).unwrap(),
+        )
+    } else {
+        (0, 0)
+    };
+    let plan = typed.into_optimized().unwrap().into_runnable().unwrap();
+    let pixels: Vec<f32> = (0..height * width)
+        .map(|i| ((i % width) as f32 / width as f32 + (i / width) as f32 / height as f32) * 0.5)
+        .collect();
+    let input = Tensor::from_shape(&[1, 1, height, width], &pixels).unwrap();
+    let outputs = plan.run(tvec!(input.into_tvalue())).unwrap();
+    let values = outputs
+        .iter()
+        .map(|o| {
+            o.try_as_plain_ram()
+                .unwrap()
+                .as_slice::<f32>()
+                .unwrap()
+                .to_vec()
+        })
+        .collect();
+    (convolutions, casts, values)
+}
+
+/// hfloc's int8 convolution ([`hfloc_net::fused::QConv`]) and casts compute tract's integers
+/// (the casts and the 3x3 convolutions bit for bit; the 1x1 products round a few near-ties the
+/// other way, 0.06 % of the keypoint logits at 640x480), so the student's outputs are tract's
+/// own to that rounding; and on x86_64 every one of its 39 int8 convolutions (the stem, the 1x1
+/// expansions and projections, the heads' 3x3, the global head's projection) moves. On aarch64
+/// tract's decluttering puts the 1x1 products channel-last, which `QConv` does not cover (nor
+/// does it run there: no SDOT kernel yet), so 7 move and the rest stay tract's. An off-by-one
+/// zero point fails it.
+#[test]
+fn int8_convolutions_and_casts_on_hflocs_kernels_reproduce_tracts_outputs() {
+    let (convolutions, casts, ours) = int8_student_outputs(96, 128, true);
+    let (_, _, tracts) = int8_student_outputs(96, 128, false);
+    let expected = if cfg!(target_arch = "x86_64") { 39 } else { 7 };
+    assert_eq!(convolutions, expected);
+    assert!(casts >= 27, "{casts} casts");
+    let [keypoints, local, global] = &ours[..] else {
+        panic!("{} outputs", ours.len())
+    };
+    let probability = max_probability_difference(keypoints, &tracts[0]);
+    let (_, local_mean) = column_cosines(local, &tracts[1], 128);
+    let global = cosine(global, &tracts[2]);
+    // At 640x480: 0.011, 0.9999985 and 0.9996.
+    assert!(
+        probability < 0.02,
+        "keypoint probability off by {probability}"
+    );
+    assert!(
+        local_mean > 0.99999,
+        "local descriptors: mean cosine {local_mean}"
+    );
+    assert!(global > 0.999, "global descriptor: cosine {global}");
+}
+
+/// With two inference threads each [`hfloc_net::fused::QConv`] splits its output channels over
+/// tract's pool; the shares compute exactly what one thread does, so the outputs are
+/// bit-identical. (Without AVX2 or VNNI, aarch64 included, both runs are tract's own.)
+#[test]
+fn int8_convolutions_split_over_two_threads_give_the_single_thread_outputs() {
+    let path = root().join("models/hfnet-int8.onnx");
+    let run = |threads: usize| {
+        let config = ModelConfig {
+            height: 240,
+            width: 320,
+            threads,
+            ..ModelConfig::default()
+        };
+        let mut model = model_with_config_fed_the_fountain_image(&path, &config);
+        let outputs = model.run().unwrap();
+        let values: Vec<Vec<f32>> = (0..outputs.0.len())
+            .map(|i| outputs.slice(i).unwrap().to_vec())
+            .collect();
+        drop(outputs);
+        let profile = model.profile(1).unwrap();
+        let convolutions = profile.iter().filter(|n| n.op == "hfloc.QConv").count();
+        (values, convolutions)
+    };
+    let (one, one_convolutions) = run(1);
+    let (two, two_convolutions) = run(2);
+    let expected = if hfloc_net::fused::qkernel::QKernel::has_vector_product() {
+        39
+    } else {
+        0
+    };
+    assert_eq!((one_convolutions, two_convolutions), (expected, expected));
+    for (i, (a, b)) in one.iter().zip(&two).enumerate() {
+        let differing = a
+            .iter()
+            .zip(b)
+            .filter(|(x, y)| x.to_bits() != y.to_bits())
+            .count();
+        assert_eq!(differing, 0, "output {i}: {differing} values differ");
+    }
+}

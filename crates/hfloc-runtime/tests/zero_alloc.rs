@@ -118,86 +118,100 @@ fn synthetic_map(width: u32, height: u32, dim: usize, global_dim: usize) -> MapD
     }
 }
 
+/// Both networks' paths: the fp32 test model, and the shipped int8 student, whose convolutions
+/// and casts run on hfloc's own int8 operators where the CPU has their kernels (x86). One test,
+/// the models in turn: the arena is one per process.
 #[test]
 fn localize_after_warm_up_makes_no_system_allocations() {
     assert!(arena::reserve(512 << 20), "cannot reserve the frame arena");
-    let model_path = root().join("build/models/test/hfnet-test-fp32.onnx");
-    assert!(
-        model_path.is_file(),
-        "{} is missing: run `bash tools/setup.sh` first",
-        model_path.display()
-    );
-    let (height, width) = declared_input_size(&model_path).unwrap().unwrap();
-    let models = ModelSet::load(
-        &model_path,
-        &ModelConfig {
-            height,
-            width,
-            threads: 1,
-            ..ModelConfig::default()
-        },
-        None,
-    )
-    .unwrap();
-    let extractor = FeatureExtractor::new(models, DetectorConfig::default()).unwrap();
-    let (dim, global_dim) = (extractor.dim(), extractor.global_dim());
+    for model in [
+        "build/models/test/hfnet-test-fp32.onnx",
+        "models/hfnet-int8.onnx",
+    ] {
+        let model_path = &root().join(model);
+        assert!(
+            model_path.is_file(),
+            "{} is missing: run `bash tools/setup.sh` first",
+            model_path.display()
+        );
+        let (height, width) = declared_input_size(model_path)
+            .unwrap()
+            .unwrap_or((480, 640));
+        let models = ModelSet::load(
+            model_path,
+            &ModelConfig {
+                height,
+                width,
+                threads: 1,
+                ..ModelConfig::default()
+            },
+            None,
+        )
+        .unwrap();
+        let extractor = FeatureExtractor::new(models, DetectorConfig::default()).unwrap();
+        let (dim, global_dim) = (extractor.dim(), extractor.global_dim());
 
-    let dir = tempfile::tempdir().unwrap();
-    let map_path = dir.path().join("synthetic.hfmap");
-    write_map(
-        &map_path,
-        &synthetic_map(width as u32, height as u32, dim, global_dim),
-    )
-    .unwrap();
-    let map = Map::open(&map_path).unwrap();
-    let mut localizer = Localizer::new(map.view(), extractor, LocalizerConfig::default()).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let map_path = dir.path().join("synthetic.hfmap");
+        write_map(
+            &map_path,
+            &synthetic_map(width as u32, height as u32, dim, global_dim),
+        )
+        .unwrap();
+        let map = Map::open(&map_path).unwrap();
+        let mut localizer =
+            Localizer::new(map.view(), extractor, LocalizerConfig::default()).unwrap();
 
-    let images_dir = root().join("maps/fountain-P11/images");
-    let frames: Vec<GrayImage> = (0..11)
-        .map(|i| load_gray(&images_dir.join(format!("{i:04}.jpg"))).unwrap())
-        .collect();
-    let camera =
-        Camera::from_colmap("PINHOLE", 1024, 683, &[919.83, 921.84, 506.56, 335.43]).unwrap();
+        let images_dir = root().join("maps/fountain-P11/images");
+        let frames: Vec<GrayImage> = (0..11)
+            .map(|i| load_gray(&images_dir.join(format!("{i:04}.jpg"))).unwrap())
+            .collect();
+        let camera =
+            Camera::from_colmap("PINHOLE", 1024, 683, &[919.83, 921.84, 506.56, 335.43]).unwrap();
 
-    for frame in frames.iter().take(2) {
-        localizer
-            .localize(
-                &frame.pixels,
-                frame.width,
-                frame.height,
-                frame.width,
-                &camera,
-            )
-            .unwrap();
+        for frame in frames.iter().take(2) {
+            localizer
+                .localize(
+                    &frame.pixels,
+                    frame.width,
+                    frame.height,
+                    frame.width,
+                    &camera,
+                )
+                .unwrap();
+        }
+        let before = arena::thread_stats();
+        for frame in frames.iter().cycle().take(20) {
+            let result = localizer
+                .localize(
+                    &frame.pixels,
+                    frame.width,
+                    frame.height,
+                    frame.width,
+                    &camera,
+                )
+                .unwrap();
+            assert!(result.keypoints > 0 && result.places_tried > 0);
+        }
+        let after = arena::thread_stats();
+        eprintln!(
+            "{}, 20 frames: {} system allocator calls, {} arena allocations, {} overflows, region touched {} MiB",
+            model_path.display(),
+            after.system_calls - before.system_calls,
+            after.arena_allocations - before.arena_allocations,
+            after.overflows - before.overflows,
+            arena::region_stats().touched >> 20
+        );
+        assert_eq!(
+            after.system_calls,
+            before.system_calls,
+            "{}: the hot path reached the system allocator",
+            model_path.display()
+        );
+        assert_eq!(after.overflows, before.overflows);
+        assert!(
+            after.arena_allocations > before.arena_allocations,
+            "inference did not run through the arena"
+        );
     }
-    let before = arena::thread_stats();
-    for frame in frames.iter().cycle().take(20) {
-        let result = localizer
-            .localize(
-                &frame.pixels,
-                frame.width,
-                frame.height,
-                frame.width,
-                &camera,
-            )
-            .unwrap();
-        assert!(result.keypoints > 0 && result.places_tried > 0);
-    }
-    let after = arena::thread_stats();
-    eprintln!(
-        "20 frames: {} system allocator calls, {} arena allocations, {} overflows, region touched {} MiB",
-        after.system_calls - before.system_calls,
-        after.arena_allocations - before.arena_allocations,
-        after.overflows - before.overflows,
-        arena::region_stats().touched >> 20
-    );
-    assert_eq!(
-        after.system_calls, before.system_calls,
-        "the hot path reached the system allocator"
-    );
-    assert_eq!(after.overflows, before.overflows);
-    assert!(
-        after.arena_allocations > before.arena_allocations,
-        "inference did not run through the arena"
-    );
 }

@@ -13,8 +13,16 @@
 //! - [`band_blocks`]: each MobileNetV2 block whose expanded activations are large is computed
 //!   in bands of rows, so those activations exist a band at a time and stay in cache between
 //!   the expansion and the depthwise convolution.
+//! - [`fuse_quantized_convolutions`]: on x86_64 with AVX2 or AVX-512 VNNI, each int8 1x1 and
+//!   full 3x3 convolution becomes one [`QConv`] node ([`qconv`], [`qkernel`]).
+//! - [`fuse_casts`]: each int8 quantising and dequantising cast becomes one vectorised [`Cast`]
+//!   node ([`quantize`]), and [`fuse_depthwise_casts`] moves those around a depthwise
+//!   convolution into its [`Depthwise3x3`] node.
 
 pub mod kernel;
+pub mod qconv;
+pub mod qkernel;
+pub mod quantize;
 
 use std::collections::HashMap;
 
@@ -28,11 +36,17 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
 use kernel::{Clamp, Geometry, Kernel};
+pub use qconv::{QConv, fuse_quantized_convolutions, rewrite_quantized_convolutions};
+pub use quantize::{Cast, fuse_casts};
 
 /// The fused operator. Inputs: the activations, channel-first (`[C, H, W]`, tract's layout on
 /// x86) or channel-last (`[H, W, C]`, its layout on aarch64), either with a leading batch axis
 /// of 1; the weights, `[C, 1, 3, 3]` channel-first or tap-major `[3, 3, C]` channel-last (so
 /// each tap's channels are one vector load); the bias `[C]`.
+///
+/// In the int8 network the convolution computes in f32 between two casts; channel-first, the
+/// node may absorb them ([`fuse_depthwise_casts`]) and read and write int8, casting one plane
+/// at a time in cache instead of passing whole f32 tensors through memory.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct Depthwise3x3 {
     geometry: Geometry,
@@ -41,6 +55,10 @@ pub struct Depthwise3x3 {
     /// Whether the activations carry the leading batch axis of 1.
     batch_axis: bool,
     channel_last: bool,
+    /// The dequantising cast of an int8 input ([`Cast::Dequantize`]), if absorbed.
+    input_cast: Option<Cast>,
+    /// The quantising cast to an int8 output ([`Cast::Quantize`]), if absorbed.
+    output_cast: Option<Cast>,
 }
 
 impl Depthwise3x3 {
@@ -49,6 +67,108 @@ impl Depthwise3x3 {
             lo: f32::from_bits(self.clamp_bits.0),
             hi: f32::from_bits(self.clamp_bits.1),
         }
+    }
+
+    fn input_type(&self) -> DatumType {
+        match self.input_cast {
+            Some(_) => i8::datum_type(),
+            None => f32::datum_type(),
+        }
+    }
+
+    fn output_type(&self) -> DatumType {
+        match self.output_cast {
+            Some(_) => i8::datum_type(),
+            None => f32::datum_type(),
+        }
+    }
+
+    /// The channel-first convolution between the absorbed casts, a few planes per call (each
+    /// thread's share): each input plane dequantised into scratch, each output plane computed
+    /// into scratch and quantised out, so the f32 planes stay in L1/L2.
+    fn eval_cast_planes(
+        &self,
+        input: &Tensor,
+        weights: &[f32],
+        bias: &[f32],
+    ) -> TractResult<Tensor> {
+        let g = self.geometry;
+        let (in_plane, out_plane) = (g.in_plane(), g.out_plane());
+        ensure!(
+            !self.channel_last && input.len() == g.channels * in_plane && out_plane > 0,
+            "hfloc.Depthwise3x3 {g:?}: int8 ends on an input of {} values",
+            input.len()
+        );
+        let (kernel, clamp) = (Kernel::best(), self.clamp());
+        let input = input.try_as_plain_ram()?;
+        // Input plane `c`, as f32: the tensor's own, or dequantised into `scratch`.
+        let plane_in = |c: usize, scratch: &mut [f32]| -> TractResult<()> {
+            if let Some(Cast::Dequantize { scale, zero_point }) = self.input_cast {
+                let q = &input.as_slice::<i8>()?[c * in_plane..][..in_plane];
+                Cast::run_dequantize(scale, zero_point, q, scratch);
+            }
+            Ok(())
+        };
+        let floats = match self.input_cast {
+            Some(_) => &[][..],
+            None => input.as_slice::<f32>()?,
+        };
+        let conv = |c: usize, scratch: &[f32], out: &mut [f32]| {
+            let plane = if self.input_cast.is_some() {
+                scratch
+            } else {
+                &floats[c * in_plane..][..in_plane]
+            };
+            kernel.run(&g, c, plane, weights, bias, clamp, out);
+        };
+        // SAFETY: every element is written below (each plane wholly, by one chunk).
+        let mut output =
+            unsafe { Tensor::uninitialized_dt(self.output_type(), &self.output_shape())? };
+        let mut view = output.try_as_plain_ram_mut()?;
+        let work = g.channels * out_plane * 9;
+        let in_scratch = if self.input_cast.is_some() {
+            in_plane
+        } else {
+            0
+        };
+        match self.output_cast {
+            Some(Cast::Quantize { scale, zero_point }) => {
+                let out = view.as_slice_mut::<i8>()?;
+                tract_linalg::multithread::par_chunks_mut(
+                    out,
+                    out_plane,
+                    work,
+                    |first, planes| {
+                        with_cast_planes(in_scratch, out_plane, |dequantised, computed| {
+                            for (i, plane) in planes.chunks_exact_mut(out_plane).enumerate() {
+                                plane_in(first + i, dequantised)?;
+                                conv(first + i, dequantised, computed);
+                                Cast::run_quantize(scale, zero_point, computed, plane);
+                            }
+                            Ok(())
+                        })
+                    },
+                )?;
+            }
+            _ => {
+                let out = view.as_slice_mut::<f32>()?;
+                tract_linalg::multithread::par_chunks_mut(
+                    out,
+                    out_plane,
+                    work,
+                    |first, planes| {
+                        with_cast_planes(in_scratch, 0, |dequantised, _| {
+                            for (i, plane) in planes.chunks_exact_mut(out_plane).enumerate() {
+                                plane_in(first + i, dequantised)?;
+                                conv(first + i, dequantised, plane);
+                            }
+                            Ok(())
+                        })
+                    },
+                )?;
+            }
+        }
+        Ok(output)
     }
 
     fn output_shape(&self) -> TVec<usize> {
@@ -65,6 +185,31 @@ impl Depthwise3x3 {
     }
 }
 
+thread_local! {
+    /// Each thread's f32 planes for [`Depthwise3x3::eval_cast_planes`] (input, output): grown
+    /// to the largest plane once, then reused, so steady-state frames allocate nothing on any
+    /// thread, tract's workers included.
+    static CAST_PLANES: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// Runs `f` on this thread's cast planes, `input` and `output` values long.
+fn with_cast_planes<R>(
+    input: usize,
+    output: usize,
+    f: impl FnOnce(&mut [f32], &mut [f32]) -> R,
+) -> R {
+    CAST_PLANES.with_borrow_mut(|(a, b)| {
+        if a.len() < input {
+            a.resize(input, 0.0);
+        }
+        if b.len() < output {
+            b.resize(output, 0.0);
+        }
+        f(&mut a[..input], &mut b[..output])
+    })
+}
+
 impl Op for Depthwise3x3 {
     fn name(&self) -> StaticName {
         "hfloc.Depthwise3x3".into()
@@ -73,7 +218,7 @@ impl Op for Depthwise3x3 {
     fn info(&self) -> TractResult<Vec<String>> {
         let c = self.clamp();
         Ok(vec![format!(
-            "{:?}, {}, clamp [{}, {}], kernel {:?}",
+            "{:?}, {}, clamp [{}, {}], kernel {:?}, casts {:?} / {:?}",
             self.geometry,
             if self.channel_last {
                 "channel-last"
@@ -82,7 +227,9 @@ impl Op for Depthwise3x3 {
             },
             c.lo,
             c.hi,
-            Kernel::best()
+            Kernel::best(),
+            self.input_cast,
+            self.output_cast
         )])
     }
 
@@ -99,6 +246,20 @@ impl EvalOp for Depthwise3x3 {
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let (input, weights, bias) = args_3!(inputs);
         let g = self.geometry;
+        if self.input_cast.is_some() || self.output_cast.is_some() {
+            let weights = weights.try_as_plain_ram()?;
+            let bias = bias.try_as_plain_ram()?;
+            let (weights, bias) = (weights.as_slice::<f32>()?, bias.as_slice::<f32>()?);
+            ensure!(
+                weights.len() == g.channels * 9 && bias.len() == g.channels,
+                "hfloc.Depthwise3x3 {g:?}: {} weights, {} biases",
+                weights.len(),
+                bias.len()
+            );
+            return Ok(tvec!(
+                self.eval_cast_planes(&input, weights, bias)?.into_tvalue()
+            ));
+        }
         let (input, weights, bias) = (
             input.try_as_plain_ram()?.as_slice::<f32>()?,
             weights.try_as_plain_ram()?.as_slice::<f32>()?,
@@ -151,8 +312,8 @@ impl EvalOp for Depthwise3x3 {
 
 impl TypedOp for Depthwise3x3 {
     fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        ensure!(inputs.len() == 3 && inputs[0].datum_type == f32::datum_type());
-        Ok(tvec!(f32::fact(self.output_shape())))
+        ensure!(inputs.len() == 3 && inputs[0].datum_type == self.input_type());
+        Ok(tvec!(self.output_type().fact(self.output_shape())))
     }
 
     fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
@@ -318,6 +479,8 @@ pub fn fuse_depthwise(model: &mut TypedModel) -> TractResult<usize> {
             clamp_bits: (clamp.lo.to_bits(), clamp.hi.to_bits()),
             batch_axis: candidate.batch_axis,
             channel_last: candidate.channel_last,
+            input_cast: None,
+            output_cast: None,
         };
         let mut patch = TypedModelPatch::new(format!("fuse {name} with {absorbed:?}"));
         let mut taps = patch.taps(model, &inputs)?;
@@ -326,6 +489,54 @@ pub fn fuse_depthwise(model: &mut TypedModel) -> TractResult<usize> {
             taps[1] = patch.add_const(format!("{name}.taps_hwc"), weights)?;
         }
         let out = patch.wire_node(format!("{name}.hfloc_depthwise"), op, &taps)?;
+        patch.shunt_outside(model, last, out[0])?;
+        patch.apply(model)?;
+        fused += 1;
+    }
+    Ok(fused)
+}
+
+/// Has every channel-first [`Depthwise3x3`] of `model` absorb the dequantising [`Cast`] before
+/// it and the quantising one after it (run after [`fuse_casts`]): an int8 network's depthwise
+/// convolutions then read and write int8. Returns how many nodes absorbed a cast. The
+/// dequantising node stays where something else reads its output.
+pub fn fuse_depthwise_casts(model: &mut TypedModel) -> TractResult<usize> {
+    let mut fused = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(op) = node.op_as::<Depthwise3x3>() else {
+            continue;
+        };
+        if op.channel_last || op.input_cast.is_some() || op.output_cast.is_some() {
+            continue;
+        }
+        let producer = model.node(node.inputs[0].node);
+        let input_cast = producer
+            .op_as::<Cast>()
+            .filter(|c| matches!(c, Cast::Dequantize { .. }))
+            .copied();
+        let quantize = sole_consumer(model, OutletId::new(id, 0)).and_then(|n| {
+            n.op_as::<Cast>()
+                .filter(|c| matches!(c, Cast::Quantize { .. }))
+                .map(|c| (n.id, *c))
+        });
+        if input_cast.is_none() && quantize.is_none() {
+            continue;
+        }
+        let fused_op = Depthwise3x3 {
+            input_cast,
+            output_cast: quantize.map(|(_, c)| c),
+            ..op.clone()
+        };
+        let name = node.name.clone();
+        let mut inputs = node.inputs.clone();
+        if input_cast.is_some() {
+            inputs[0] = producer.inputs[0];
+        }
+        let last = OutletId::new(quantize.map_or(id, |(q, _)| q), 0);
+        let mut patch = TypedModelPatch::new(format!("{name} with its int8 casts"));
+        let taps = patch.taps(model, &inputs)?;
+        let out = patch.wire_node(format!("{name}.int8"), fused_op, &taps)?;
         patch.shunt_outside(model, last, out[0])?;
         patch.apply(model)?;
         fused += 1;

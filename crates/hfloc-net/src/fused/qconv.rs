@@ -1,0 +1,589 @@
+//! hfloc's quantised convolution: tract's int8 `EinSum` (1x1) and `Conv` (3x3, stride 1 or 2)
+//! nodes as one operator each, on the CPU's vector integer product ([`super::qkernel`]).
+//!
+//! tract 0.23 lowers each quantised convolution to its integer product plus a dozen passes over
+//! the i32 result (zero-point sums and corrections, the requantising `Scale`, clamps, casts):
+//! 88 % of the int8 frame on a VNNI machine, whose products themselves ran at 1.06x f32
+//! (BENCHMARKS.md, "Nor on a machine with VNNI"). [`QConv`] computes the same function in one
+//! pass: packed activations, `vpdpbusd` (or AVX2's `vpmaddwd`), and the requantisation in the
+//! store, rounded as tract rounds ([`Rounding`]).
+//!
+//! A 3x3 convolution reads its input through phase planes: the input offset to unsigned,
+//! padded by one pixel of the zero point, and (stride 2) split by row and column parity. Each
+//! kernel tap of each channel is then one contiguous run of a phase plane, over a grid one or
+//! two columns wider than the output, so the taps are the rows of one product (K = 9 x C)
+//! with no im2col; the extra columns are dropped when the result is copied out.
+//!
+//! With more than one inference thread, a large product's output channels are split over
+//! tract's pool (`product_on_executor`).
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
+use tract_onnx::tract_core::ops::einsum::EinSum;
+use tract_onnx::tract_core::ops::nn::DataFormat;
+use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
+
+use super::padded_3x3_stride;
+use super::qkernel::{PackedWeights, QKernel, Rounding, Rows, Scales, packed_len};
+
+/// The shape of one quantised convolution. `kernel` is 1 (no padding, stride 1) or 3 (one pixel
+/// of padding, stride 1 or 2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct QGeometry {
+    pub in_channels: usize,
+    pub in_h: usize,
+    pub in_w: usize,
+    pub out_channels: usize,
+    pub kernel: usize,
+    pub stride: usize,
+}
+
+impl QGeometry {
+    pub fn out_h(&self) -> usize {
+        self.in_h / self.stride
+    }
+
+    pub fn out_w(&self) -> usize {
+        self.in_w / self.stride
+    }
+
+    /// K of the product: input channels times kernel taps.
+    pub fn k(&self) -> usize {
+        self.in_channels * self.kernel * self.kernel
+    }
+
+    /// Width of a phase plane row, and of the grid the product computes: the padded row split
+    /// by the stride.
+    fn phase_row(&self) -> usize {
+        (self.in_w + 2) / self.stride
+    }
+
+    /// Bytes of one phase plane.
+    fn phase_plane(&self) -> usize {
+        (self.in_h + 2) / self.stride * self.phase_row()
+    }
+
+    /// Columns of the product: every output pixel, plus the padding columns of a 3x3 grid.
+    fn columns(&self) -> usize {
+        if self.kernel == 1 {
+            self.in_h * self.in_w
+        } else {
+            self.out_h() * self.phase_row()
+        }
+    }
+
+    /// Where each of the K rows of a 3x3 product starts in the phase planes.
+    fn tap_starts(&self) -> Vec<usize> {
+        let (s, row, plane) = (self.stride, self.phase_row(), self.phase_plane());
+        (0..self.k())
+            .map(|k| {
+                let (c, ky, kx) = (k / 9, k % 9 / 3, k % 3);
+                let phase = (ky % s) * s + kx % s;
+                (c * s * s + phase) * plane + (ky / s) * row + kx / s
+            })
+            .collect()
+    }
+
+    /// Bytes of the phase planes: every plane, plus the two a tap's run reaches past the last.
+    fn phase_bytes(&self) -> usize {
+        self.in_channels * self.stride * self.stride * self.phase_plane() + 2
+    }
+
+    /// Offsets the signed input to unsigned, pads it with `zero` and splits it into phase planes.
+    fn fill_phase_planes(&self, input: &[i8], zero: u8, planes: &mut [u8]) {
+        let (s, row, plane) = (self.stride, self.phase_row(), self.phase_plane());
+        let (h, w) = (self.in_h, self.in_w);
+        planes.fill(zero);
+        for c in 0..self.in_channels {
+            let src = &input[c * h * w..][..h * w];
+            for y in 0..h {
+                let py = y + 1;
+                for px_parity in 0..s {
+                    let phase = (py % s) * s + px_parity;
+                    let base = (c * s * s + phase) * plane + (py / s) * row;
+                    // Padded column `px` = `x + 1` has parity `px_parity` and phase column
+                    // `px / s`.
+                    let first_x = (px_parity + s - 1) % s;
+                    let dst = &mut planes[base..][..row];
+                    for x in (first_x..w).step_by(s) {
+                        dst[(x + 1) / s] = (src[y * w + x] as u8) ^ 0x80;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The fused operator. Inputs: the int8 activations, channel-first (`[C, H, W]`, optionally with
+/// a batch axis of 1); the weights packed by [`PackedWeights`] (`[O, K rounded up to 4]`); one
+/// requantisation multiplier (f32) and one offset (i32) per output channel.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct QConv {
+    geometry: QGeometry,
+    /// The input's zero point as an unsigned byte (`a0 + 128`).
+    input_zero: u8,
+    output_zero: i32,
+    rounding: Rounding,
+    output_shape: TVec<usize>,
+}
+
+impl Op for QConv {
+    fn name(&self) -> StaticName {
+        "hfloc.QConv".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "{:?}, kernel {:?}",
+            self.geometry,
+            QKernel::best()
+        )])
+    }
+
+    fn validation(&self) -> Validation {
+        Validation::Rounding
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for QConv {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let (input, weights, multipliers, offsets) = args_4!(inputs);
+        let g = self.geometry;
+        let input = input.try_as_plain_ram()?.as_slice::<i8>()?;
+        let weights = weights.try_as_plain_ram()?.as_slice::<i8>()?;
+        let multipliers = multipliers.try_as_plain_ram()?.as_slice::<f32>()?;
+        let offsets = offsets.try_as_plain_ram()?.as_slice::<i32>()?;
+        let quads = g.k().div_ceil(4);
+        ensure!(
+            input.len() == g.in_channels * g.in_h * g.in_w
+                && weights.len() == g.out_channels * quads * 4
+                && multipliers.len() == g.out_channels
+                && offsets.len() == g.out_channels,
+            "hfloc.QConv {g:?}: inputs of {} / {} / {} / {} values",
+            input.len(),
+            weights.len(),
+            multipliers.len(),
+            offsets.len()
+        );
+        let weights = PackedWeights {
+            out_channels: g.out_channels,
+            k: g.k(),
+            bytes: weights,
+        };
+        let scales = Scales {
+            multipliers,
+            offsets,
+            output_zero: self.output_zero,
+            rounding: self.rounding,
+        };
+        // SAFETY: every element is written below: by the product (1x1) or the copy out (3x3).
+        let mut output = unsafe { Tensor::uninitialized::<i8>(&self.output_shape)? };
+        let mut view = output.try_as_plain_ram_mut()?;
+        let out = view.as_slice_mut::<i8>()?;
+        let columns = g.columns();
+        if g.kernel == 1 {
+            let rows = Rows::Signed {
+                data: input,
+                stride: columns,
+            };
+            product_on_executor(weights, scales, rows, columns, out)?;
+        } else {
+            let mut planes = vec![0u8; g.phase_bytes()];
+            g.fill_phase_planes(input, self.input_zero, &mut planes);
+            let starts = g.tap_starts();
+            let rows = Rows::Unsigned {
+                data: &planes,
+                starts: &starts,
+            };
+            let mut wide = vec![0i8; g.out_channels * columns];
+            product_on_executor(weights, scales, rows, columns, &mut wide)?;
+            let (out_h, out_w, row) = (g.out_h(), g.out_w(), g.phase_row());
+            for (dst, src) in out
+                .chunks_exact_mut(out_w)
+                .zip(wide.chunks_exact(row).take(g.out_channels * out_h))
+            {
+                dst.copy_from_slice(&src[..out_w]);
+            }
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+}
+
+impl TypedOp for QConv {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 4 && inputs[0].datum_type == i8::datum_type());
+        Ok(tvec!(i8::fact(&*self.output_shape)))
+    }
+
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        let g = &self.geometry;
+        Ok(tvec!((
+            Cost::FMA(i8::datum_type()),
+            (g.out_channels * g.k() * g.out_h() * g.out_w()).to_dim()
+        )))
+    }
+
+    as_op!();
+}
+
+/// The constant behind `outlet` as `len` values of `T`, a scalar broadcast to `len`.
+fn konst_values<T: Datum + Copy>(
+    model: &TypedModel,
+    outlet: OutletId,
+    len: usize,
+) -> Option<Vec<T>> {
+    let konst = model.outlet_fact(outlet).ok()?.konst.clone()?;
+    if konst.datum_type() != T::datum_type() {
+        return None;
+    }
+    let values = konst
+        .try_as_plain_ram()
+        .ok()?
+        .as_slice::<T>()
+        .ok()?
+        .to_vec();
+    match values.len() {
+        1 => Some(vec![values[0]; len]),
+        n if n == len => Some(values),
+        _ => None,
+    }
+}
+
+/// A quantised convolution [`QConv`] covers, read off a node.
+struct Candidate {
+    geometry: QGeometry,
+    /// `[O][K]`, row-major.
+    weights: Vec<i8>,
+    output_shape: TVec<usize>,
+}
+
+/// A constant's int8 values, where it has them in memory.
+fn i8_values(tensor: &Tensor) -> Option<Vec<i8>> {
+    Some(
+        tensor
+            .try_as_plain_ram()
+            .ok()?
+            .as_slice::<i8>()
+            .ok()?
+            .to_vec(),
+    )
+}
+
+/// A 1x1 convolution as tract declutters it: an int8 `EinSum` of channel-first activations
+/// (`[C, H, W]` or `[C]`, perhaps with a batch axis) and `[O, C]` weights, with per-tensor or
+/// per-channel quantisation inputs.
+fn pointwise_candidate(model: &TypedModel, node: &TypedNode) -> Option<Candidate> {
+    let einsum = node.op_as::<EinSum>()?;
+    if einsum.q_params != Some(i8::datum_type()) || node.inputs.len() != 9 {
+        return None;
+    }
+    let formula = einsum.axes.to_string();
+    let (inputs, output) = formula.split_once("->")?;
+    let inputs: Vec<&str> = inputs.split(',').collect();
+    let per_channel = |s: &str| s.is_empty() || s == "O";
+    // Channel-first: an optional batch axis, the channels, then the pixel axes, the same in
+    // the output (or none, where the global head's projection squeezes its 1x1 input).
+    let (batch, pixel_axes) = match inputs[0].strip_prefix('N') {
+        Some(rest) => (true, rest.strip_prefix('I')?),
+        None => (false, inputs[0].strip_prefix('I')?),
+    };
+    let output_axes = output.strip_prefix('N').unwrap_or(output);
+    let channel_first = inputs.len() == 9
+        && !pixel_axes.contains(['I', 'O', 'N'])
+        && inputs[1] == "OI"
+        && inputs[2] == "O"
+        && inputs[3..5].iter().all(|s| s.is_empty())
+        && inputs[5..7].iter().all(|s| per_channel(s))
+        && inputs[7..9].iter().all(|s| s.is_empty())
+        && (output_axes == "O" || output_axes.strip_prefix('O') == Some(pixel_axes));
+    if !channel_first {
+        return None;
+    }
+    let input = model.outlet_fact(node.inputs[0]).ok()?;
+    let shape = input.shape.as_concrete()?;
+    let (c, pixels) = match (batch, shape) {
+        (true, [1, c, pixels @ ..]) | (false, [c, pixels @ ..]) => (*c, pixels),
+        _ => return None,
+    };
+    // An output without pixel axes (the projection's `NIHW->NO`) only where there is one pixel.
+    if output_axes == "O" && pixels.iter().product::<usize>() != 1 {
+        return None;
+    }
+    // The pixels as one row of the product.
+    let (h, w) = (1, pixels.iter().product::<usize>());
+    let weights = model.outlet_fact(node.inputs[1]).ok()?.konst.clone()?;
+    let o = *weights.shape().first()?;
+    if input.datum_type != i8::datum_type()
+        || weights.datum_type() != i8::datum_type()
+        || weights.shape() != [o, c]
+    {
+        return None;
+    }
+    let output_shape: TVec<usize> = node.outputs[0].fact.shape.as_concrete()?.into();
+    if output_shape.iter().product::<usize>() != o * h * w {
+        return None;
+    }
+    Some(Candidate {
+        geometry: QGeometry {
+            in_channels: c,
+            in_h: h,
+            in_w: w,
+            out_channels: o,
+            kernel: 1,
+            stride: 1,
+        },
+        weights: i8_values(&weights)?,
+        output_shape,
+    })
+}
+
+/// A full 3x3 convolution padded by one pixel, stride 1 or 2 (even input sizes), channel-first.
+fn full_3x3_candidate(model: &TypedModel, node: &TypedNode) -> Option<Candidate> {
+    let conv = node.op_as::<Conv>()?;
+    let stride = padded_3x3_stride(&conv.pool_spec)?;
+    if conv.q_params != Some(i8::datum_type())
+        || node.inputs.len() != 9
+        || conv.group != 1
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || !matches!(
+            conv.pool_spec.data_format,
+            DataFormat::CHW | DataFormat::NCHW
+        )
+    {
+        return None;
+    }
+    let input = model.outlet_fact(node.inputs[0]).ok()?;
+    let (c, h, w) = match input.shape.as_concrete()? {
+        [1, c, h, w] | [c, h, w] => (*c, *h, *w),
+        _ => return None,
+    };
+    let weights = model.outlet_fact(node.inputs[1]).ok()?.konst.clone()?;
+    let o = conv.pool_spec.output_channels;
+    if input.datum_type != i8::datum_type()
+        || weights.datum_type() != i8::datum_type()
+        || weights.shape() != [o, c, 3, 3]
+        || c != conv.pool_spec.input_channels
+        || (stride == 2 && (h % 2 != 0 || w % 2 != 0))
+    {
+        return None;
+    }
+    let geometry = QGeometry {
+        in_channels: c,
+        in_h: h,
+        in_w: w,
+        out_channels: o,
+        kernel: 3,
+        stride,
+    };
+    let output_shape: TVec<usize> = node.outputs[0].fact.shape.as_concrete()?.into();
+    if output_shape.iter().product::<usize>() != o * geometry.out_h() * geometry.out_w() {
+        return None;
+    }
+    Some(Candidate {
+        geometry,
+        weights: i8_values(&weights)?,
+        output_shape,
+    })
+}
+
+/// A candidate's constants, as [`QConv`] takes them.
+struct Requantisation {
+    /// The input zero point as an unsigned byte.
+    input_zero: u8,
+    output_zero: i32,
+    rounding: Rounding,
+    /// [`PackedWeights`] bytes.
+    packed: Vec<i8>,
+    multipliers: Vec<f32>,
+    offsets: Vec<i32>,
+}
+
+/// The quantisation inputs of a candidate node (inputs 2 to 8: bias, input zero point and scale,
+/// weight zero points and scales, output zero point and scale), folded into the operator's
+/// zero points and per-channel requantisation. `None` where one is not a constant, or the
+/// weights are not symmetric (the product has no weight zero point).
+fn requantisation(
+    model: &TypedModel,
+    node: &TypedNode,
+    candidate: &Candidate,
+) -> Option<Requantisation> {
+    let o = candidate.geometry.out_channels;
+    let input = |i: usize| node.inputs[i];
+    let bias = konst_values::<i32>(model, input(2), o)?;
+    let a_zero = *konst_values::<i32>(model, input(3), 1)?.first()?;
+    let a_scale = *konst_values::<f32>(model, input(4), 1)?.first()?;
+    let w_zero = konst_values::<i32>(model, input(5), o)?;
+    let w_scale = konst_values::<f32>(model, input(6), o)?;
+    let c_zero = *konst_values::<i32>(model, input(7), 1)?.first()?;
+    let c_scale = *konst_values::<f32>(model, input(8), 1)?.first()?;
+    if w_zero.iter().any(|&z| z != 0) || !(-128..=127).contains(&a_zero) {
+        return None;
+    }
+    let k = candidate.geometry.k();
+    let bytes = PackedWeights::pack(&candidate.weights, o, k);
+    let packed = PackedWeights {
+        out_channels: o,
+        k,
+        bytes: &bytes,
+    };
+    let unsigned_zero = a_zero + 128;
+    // tract's order: `(a_scale * w_scale) / c_scale`, in f32.
+    let multipliers: Vec<f32> = w_scale.iter().map(|s| a_scale * s / c_scale).collect();
+    let offsets: Vec<i32> = packed
+        .sums()
+        .iter()
+        .zip(&bias)
+        .map(|(sum, b)| b.wrapping_sub(unsigned_zero.wrapping_mul(*sum)))
+        .collect();
+    // tract folds the scales into one constant and applies it in fixed point when all its
+    // values are equal, else by an f32 multiply ([`Rounding`]).
+    let rounding = if multipliers
+        .iter()
+        .all(|m| m.to_bits() == multipliers[0].to_bits())
+    {
+        Rounding::ExactProduct
+    } else {
+        Rounding::F32Product
+    };
+    Some(Requantisation {
+        input_zero: unsigned_zero as u8,
+        output_zero: c_zero,
+        rounding,
+        packed: bytes,
+        multipliers,
+        offsets,
+    })
+}
+
+/// Below this many multiply-adds a convolution runs on the calling thread: a hand-over to
+/// tract's pool costs tens of microseconds, and each share packs its input again.
+const PARALLEL_MACS: usize = 4 << 20;
+
+/// The product `out = weights x rows`, its output channels split evenly over tract's executor
+/// (as many shares as it has threads, each packing its own blocks into that thread's scratch;
+/// one share, on this thread, when tract runs single-threaded or the product is small).
+fn product_on_executor(
+    weights: PackedWeights<'_>,
+    scales: Scales<'_>,
+    rows: Rows<'_>,
+    columns: usize,
+    out: &mut [i8],
+) -> TractResult<()> {
+    use tract_linalg::multithread::{current_threading_element_threshold, par_chunks_mut};
+    let macs = weights.out_channels * weights.k * columns;
+    // `par_chunks_mut` splits work of two element thresholds into one share per thread, and
+    // runs anything under that inline.
+    let work = if macs >= PARALLEL_MACS {
+        2 * current_threading_element_threshold().max(1)
+    } else {
+        0
+    };
+    par_chunks_mut(out, columns.max(1), work, |first, share| {
+        let count = share.len() / columns.max(1);
+        let stride = weights.quads() * 4;
+        let weights = PackedWeights {
+            out_channels: count,
+            k: weights.k,
+            bytes: &weights.bytes[first * stride..][..count * stride],
+        };
+        let scales = Scales {
+            multipliers: &scales.multipliers[first..][..count],
+            offsets: &scales.offsets[first..][..count],
+            ..scales
+        };
+        with_packed(packed_len(weights.k), |packed| {
+            QKernel::best().run(weights, scales, rows, columns, packed, share)
+        });
+        Ok(())
+    })
+}
+
+thread_local! {
+    /// Each thread's packing scratch for [`product_on_executor`]: grown to the largest
+    /// convolution's once, then reused, so steady-state frames allocate nothing for it on any
+    /// thread.
+    static PACKED: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on this thread's packing scratch, `len` bytes long.
+fn with_packed<R>(len: usize, f: impl FnOnce(&mut [u8]) -> R) -> R {
+    PACKED.with_borrow_mut(|packed| {
+        if packed.len() < len {
+            packed.resize(len, 0);
+        }
+        f(&mut packed[..len])
+    })
+}
+
+/// Replaces every int8 1x1 and full 3x3 convolution of `model` (decluttered, not yet optimised)
+/// that [`QConv`] covers by one; returns how many it replaced. Does nothing on a CPU without
+/// a vector integer product the kernels use (AVX2 or AVX-512 VNNI), where tract's own
+/// lowering stays.
+pub fn fuse_quantized_convolutions(model: &mut TypedModel) -> TractResult<usize> {
+    if !QKernel::has_vector_product() {
+        return Ok(0);
+    }
+    rewrite_quantized_convolutions(model)
+}
+
+/// [`fuse_quantized_convolutions`] on any CPU (the tests run the portable kernel through it).
+pub fn rewrite_quantized_convolutions(model: &mut TypedModel) -> TractResult<usize> {
+    let mut fused = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(candidate) =
+            pointwise_candidate(model, node).or_else(|| full_3x3_candidate(model, node))
+        else {
+            continue;
+        };
+        let Some(Requantisation {
+            input_zero,
+            output_zero,
+            rounding,
+            packed,
+            multipliers,
+            offsets,
+        }) = requantisation(model, node, &candidate)
+        else {
+            continue;
+        };
+        let (name, data) = (node.name.clone(), node.inputs[0]);
+        let o = candidate.geometry.out_channels;
+        let quads = candidate.geometry.k().div_ceil(4);
+        let op = QConv {
+            geometry: candidate.geometry,
+            input_zero,
+            output_zero,
+            rounding,
+            output_shape: candidate.output_shape,
+        };
+        let mut patch = TypedModelPatch::new(format!("hfloc int8 convolution {name}"));
+        let data = patch.tap_model(model, data)?;
+        let weights = patch.add_const(
+            format!("{name}.packed_weights"),
+            Tensor::from_shape(&[o, quads * 4], &packed)?,
+        )?;
+        let multipliers = patch.add_const(
+            format!("{name}.multipliers"),
+            Tensor::from_shape(&[o], &multipliers)?,
+        )?;
+        let offsets = patch.add_const(
+            format!("{name}.offsets"),
+            Tensor::from_shape(&[o], &offsets)?,
+        )?;
+        let out = patch.wire_node(
+            format!("{name}.hfloc_qconv"),
+            op,
+            &[data, weights, multipliers, offsets],
+        )?;
+        patch.shunt_outside(model, OutletId::new(id, 0), out[0])?;
+        patch.apply(model)?;
+        fused += 1;
+    }
+    Ok(fused)
+}

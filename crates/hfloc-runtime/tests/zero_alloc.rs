@@ -169,19 +169,7 @@ fn localize_after_warm_up_makes_no_system_allocations() {
         let camera =
             Camera::from_colmap("PINHOLE", 1024, 683, &[919.83, 921.84, 506.56, 335.43]).unwrap();
 
-        for frame in frames.iter().take(2) {
-            localizer
-                .localize(
-                    &frame.pixels,
-                    frame.width,
-                    frame.height,
-                    frame.width,
-                    &camera,
-                )
-                .unwrap();
-        }
-        let before = arena::thread_stats();
-        for frame in frames.iter().cycle().take(20) {
+        let mut localize = |frame: &GrayImage| {
             let result = localizer
                 .localize(
                     &frame.pixels,
@@ -192,7 +180,10 @@ fn localize_after_warm_up_makes_no_system_allocations() {
                 )
                 .unwrap();
             assert!(result.keypoints > 0 && result.places_tried > 0);
-        }
+        };
+        frames.iter().take(2).for_each(&mut localize);
+        let before = arena::thread_stats();
+        frames.iter().cycle().take(20).for_each(&mut localize);
         let after = arena::thread_stats();
         eprintln!(
             "{}, 20 frames: {} system allocator calls, {} arena allocations, {} overflows, region touched {} MiB",

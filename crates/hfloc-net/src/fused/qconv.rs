@@ -126,6 +126,9 @@ pub struct QConv {
     output_zero: i32,
     rounding: Rounding,
     output_shape: TVec<usize>,
+    /// A 3x3's row starts in the phase planes, one per K ([`QGeometry::tap_starts`]), fixed
+    /// by the geometry so computed once; empty for a 1x1.
+    tap_starts: Vec<usize>,
 }
 
 impl Op for QConv {
@@ -195,10 +198,9 @@ impl EvalOp for QConv {
         } else {
             let mut planes = vec![0u8; g.phase_bytes()];
             g.fill_phase_planes(input, self.input_zero, &mut planes);
-            let starts = g.tap_starts();
             let rows = Rows::Unsigned {
                 data: &planes,
-                starts: &starts,
+                starts: &self.tap_starts,
             };
             let mut wide = vec![0i8; g.out_channels * columns];
             product_on_executor(weights, scales, rows, columns, &mut wide)?;
@@ -555,12 +557,18 @@ pub fn rewrite_quantized_convolutions(model: &mut TypedModel) -> TractResult<usi
         let (name, data) = (node.name.clone(), node.inputs[0]);
         let o = candidate.geometry.out_channels;
         let quads = candidate.geometry.k().div_ceil(4);
+        let geometry = candidate.geometry;
         let op = QConv {
-            geometry: candidate.geometry,
+            geometry,
             input_zero,
             output_zero,
             rounding,
             output_shape: candidate.output_shape,
+            tap_starts: if geometry.kernel == 1 {
+                Vec::new()
+            } else {
+                geometry.tap_starts()
+            },
         };
         let mut patch = TypedModelPatch::new(format!("hfloc int8 convolution {name}"));
         let data = patch.tap_model(model, data)?;

@@ -274,6 +274,15 @@ impl QKernel {
     }
 }
 
+/// The output channels in tiles of at most `rows`, as `(first channel, count)`: the vector
+/// kernels' steps.
+#[cfg(target_arch = "x86_64")]
+fn channel_tiles(o_count: usize, rows: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..o_count)
+        .step_by(rows)
+        .map(move |o0| (o0, rows.min(o_count - o0)))
+}
+
 /// Scratch bytes [`QKernel::run`] packs a block into, for `k` rows.
 pub fn packed_len(k: usize) -> usize {
     k.div_ceil(4) * BLOCK_PIXELS.div_ceil(GROUP).next_multiple_of(2) * QUAD_BYTES
@@ -414,9 +423,7 @@ mod vnni {
                 && weights.bytes.len() >= o_count * quads * 4
                 && groups.is_multiple_of(2)
         );
-        let mut o0 = 0;
-        while o0 < o_count {
-            let rows = ROWS.min(o_count - o0);
+        for (o0, rows) in super::channel_tiles(o_count, ROWS) {
             // SAFETY (all calls): the bounds asserted above; the CPU features of this function.
             unsafe {
                 match rows {
@@ -430,7 +437,6 @@ mod vnni {
                     _ => tile::<1>(weights, scales, block, groups, o0, p0, n, columns, out),
                 }
             }
-            o0 += rows;
         }
     }
 
@@ -571,9 +577,7 @@ mod avx2 {
             block.len() >= groups * quads * QUAD_BYTES
                 && weights.bytes.len() >= o_count * quads * 4
         );
-        let mut o0 = 0;
-        while o0 < o_count {
-            let rows = ROWS.min(o_count - o0);
+        for (o0, rows) in super::channel_tiles(o_count, ROWS) {
             // SAFETY (all calls): the bounds asserted above; the CPU feature of this function.
             unsafe {
                 match rows {
@@ -582,7 +586,6 @@ mod avx2 {
                     _ => tile::<1>(weights, scales, block, groups, o0, p0, n, columns, out),
                 }
             }
-            o0 += rows;
         }
     }
 

@@ -13,4 +13,6 @@ pub mod ransac;
 pub mod refine;
 pub mod retrieval;
 pub mod rng;
+#[cfg(target_arch = "aarch64")]
+pub mod sdot;
 pub mod triangulate;

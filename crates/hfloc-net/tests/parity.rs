@@ -383,17 +383,15 @@ fn int8_student_outputs(
 /// hfloc's int8 convolution ([`hfloc_net::fused::QConv`]) and casts compute tract's integers
 /// (the casts and the 3x3 convolutions bit for bit; the 1x1 products round a few near-ties the
 /// other way, 0.06 % of the keypoint logits at 640x480), so the student's outputs are tract's
-/// own to that rounding; and on x86_64 every one of its 39 int8 convolutions (the stem, the 1x1
-/// expansions and projections, the heads' 3x3, the global head's projection) moves. On aarch64
-/// tract's decluttering puts the 1x1 products channel-last, which `QConv` does not cover (nor
-/// does it run there: no SDOT kernel yet), so 7 move and the rest stay tract's. An off-by-one
-/// zero point fails it.
+/// own to that rounding; and every one of its 39 int8 convolutions (the stem, the 1x1
+/// expansions and projections, the heads' 3x3, the global head's projection) moves, on aarch64
+/// too, where tract's decluttering puts the expansions' outputs and the projections' inputs
+/// channel-last. An off-by-one zero point fails it.
 #[test]
 fn int8_convolutions_and_casts_on_hflocs_kernels_reproduce_tracts_outputs() {
     let (convolutions, casts, ours) = int8_student_outputs(96, 128, true);
     let (_, _, tracts) = int8_student_outputs(96, 128, false);
-    let expected = if cfg!(target_arch = "x86_64") { 39 } else { 7 };
-    assert_eq!(convolutions, expected);
+    assert_eq!(convolutions, 39);
     assert!(casts >= 27, "{casts} casts");
     let [keypoints, local, global] = &ours[..] else {
         panic!("{} outputs", ours.len())
@@ -415,7 +413,8 @@ fn int8_convolutions_and_casts_on_hflocs_kernels_reproduce_tracts_outputs() {
 
 /// With two inference threads each [`hfloc_net::fused::QConv`] splits its output channels over
 /// tract's pool; the shares compute exactly what one thread does, so the outputs are
-/// bit-identical. (Without AVX2 or VNNI, aarch64 included, both runs are tract's own.)
+/// bit-identical: channel-first products split by output channels, channel-last ones (on
+/// aarch64) by pixels. (Without AVX2, VNNI or `sdot`, both runs are tract's own.)
 #[test]
 fn int8_convolutions_split_over_two_threads_give_the_single_thread_outputs() {
     let path = root().join("models/hfnet-int8.onnx");

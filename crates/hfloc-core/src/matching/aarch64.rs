@@ -1,6 +1,6 @@
 //! AArch64 kernels. NEON is in the baseline of every aarch64 target, so the f32 and i16
 //! kernels always run; `sdot` (FEAT_DotProd: Cortex-A55/A76 and later) is detected at run
-//! time. Its intrinsics are unstable in Rust 1.95, so it is written as inline assembly.
+//! time (`crate::sdot`).
 //!
 //! Every kernel here runs 8 queries × the 8 rows of a block (16 accumulators of 4 lanes,
 //! half the vector registers), four times per block; one register of a tile unit holds
@@ -12,6 +12,8 @@ use std::arch::aarch64::{
 };
 use std::arch::is_aarch64_feature_detected;
 use std::mem::transmute;
+
+use crate::sdot::sdot_lane;
 
 use super::kernel::{BLOCK, F32Kernel, GROUP, IntEntry, IntKernel, Top2};
 
@@ -175,31 +177,11 @@ fn i16_quarter<const Q: usize>(
     offer_i32::<Q>(top, &acc[..valid], first_row);
 }
 
-/// `sdot acc.4s, q.16b, d.4b[L]`: each lane of `acc` (one query) gains the dot product of
-/// that query's 4 dimensions in `q` with the 4 dimensions of row `L` in `d`.
 #[target_feature(enable = "neon,dotprod")]
 #[inline]
-fn sdot<const L: i32>(acc: int32x4_t, q: int8x16_t, d: int8x16_t) -> int32x4_t {
-    let mut acc = acc;
-    // SAFETY: a register-only instruction of FEAT_DotProd, which this function requires.
-    unsafe {
-        std::arch::asm!(
-            "sdot {acc:v}.4s, {q:v}.16b, {d:v}.4b[{lane}]",
-            acc = inout(vreg) acc,
-            q = in(vreg) q,
-            d = in(vreg) d,
-            lane = const L,
-            options(pure, nomem, nostack, preserves_flags),
-        );
-    }
-    acc
-}
-
-#[target_feature(enable = "neon,dotprod")]
-#[inline]
-fn sdot_lane<const L: i32>(acc: &mut [int32x4_t; 2], q: &[int8x16_t; 2], d: int8x16_t) {
-    acc[0] = sdot::<L>(acc[0], q[0], d);
-    acc[1] = sdot::<L>(acc[1], q[1], d);
+fn sdot_pair<const L: i32>(acc: &mut [int32x4_t; 2], q: &[int8x16_t; 2], d: int8x16_t) {
+    acc[0] = sdot_lane::<L>(acc[0], q[0], d);
+    acc[1] = sdot_lane::<L>(acc[1], q[1], d);
 }
 
 /// `sdot` kernel: each query register is 4 queries × 4 dimensions, each tile register
@@ -247,14 +229,14 @@ fn sdot_quarter<const Q: usize>(
         // SAFETY: as above.
         let d: [int8x16_t; 2] = unsafe { transmute(*d) };
         let q = [q[2 * Q], q[2 * Q + 1]];
-        sdot_lane::<0>(&mut acc[0], &q, d[0]);
-        sdot_lane::<1>(&mut acc[1], &q, d[0]);
-        sdot_lane::<2>(&mut acc[2], &q, d[0]);
-        sdot_lane::<3>(&mut acc[3], &q, d[0]);
-        sdot_lane::<0>(&mut acc[4], &q, d[1]);
-        sdot_lane::<1>(&mut acc[5], &q, d[1]);
-        sdot_lane::<2>(&mut acc[6], &q, d[1]);
-        sdot_lane::<3>(&mut acc[7], &q, d[1]);
+        sdot_pair::<0>(&mut acc[0], &q, d[0]);
+        sdot_pair::<1>(&mut acc[1], &q, d[0]);
+        sdot_pair::<2>(&mut acc[2], &q, d[0]);
+        sdot_pair::<3>(&mut acc[3], &q, d[0]);
+        sdot_pair::<0>(&mut acc[4], &q, d[1]);
+        sdot_pair::<1>(&mut acc[5], &q, d[1]);
+        sdot_pair::<2>(&mut acc[6], &q, d[1]);
+        sdot_pair::<3>(&mut acc[7], &q, d[1]);
     }
     offer_i32::<Q>(top, &acc[..valid], first_row);
 }

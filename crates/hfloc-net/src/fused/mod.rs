@@ -13,8 +13,9 @@
 //! - [`band_blocks`]: each MobileNetV2 block whose expanded activations are large is computed
 //!   in bands of rows, so those activations exist a band at a time and stay in cache between
 //!   the expansion and the depthwise convolution.
-//! - [`fuse_quantized_convolutions`]: on x86_64 with AVX2 or AVX-512 VNNI, each int8 1x1 and
-//!   full 3x3 convolution becomes one [`QConv`] node ([`qconv`], [`qkernel`]).
+//! - [`fuse_quantized_convolutions`]: on x86_64 with AVX2 or AVX-512 VNNI and on aarch64 with
+//!   `sdot`, each int8 1x1 and full 3x3 convolution becomes one [`QConv`] node ([`qconv`],
+//!   [`qkernel`]).
 //! - [`fuse_casts`]: each int8 quantising and dequantising cast becomes one vectorised [`Cast`]
 //!   node ([`quantize`]), and [`fuse_depthwise_casts`] moves those around a depthwise
 //!   convolution into its [`Depthwise3x3`] node.
@@ -44,9 +45,10 @@ pub use quantize::{Cast, fuse_casts};
 /// of 1; the weights, `[C, 1, 3, 3]` channel-first or tap-major `[3, 3, C]` channel-last (so
 /// each tap's channels are one vector load); the bias `[C]`.
 ///
-/// In the int8 network the convolution computes in f32 between two casts; channel-first, the
-/// node may absorb them ([`fuse_depthwise_casts`]) and read and write int8, casting one plane
-/// at a time in cache instead of passing whole f32 tensors through memory.
+/// In the int8 network the convolution computes in f32 between two casts; the node may absorb
+/// them ([`fuse_depthwise_casts`]) and read and write int8, casting one plane (channel-first)
+/// or a band of rows (channel-last) at a time in cache instead of passing whole f32 tensors
+/// through memory.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct Depthwise3x3 {
     geometry: Geometry,
@@ -171,6 +173,90 @@ impl Depthwise3x3 {
         Ok(output)
     }
 
+    /// The channel-last convolution between the absorbed casts, a band of output rows at a
+    /// time (each thread's share in bands): the input rows a band reads dequantised into
+    /// scratch, the band computed into scratch and quantised out.
+    fn eval_cast_rows(&self, input: &Tensor, weights: &[f32], bias: &[f32]) -> TractResult<Tensor> {
+        let g = self.geometry;
+        let (in_row, out_row) = (g.in_w * g.channels, g.out_w() * g.channels);
+        ensure!(
+            self.channel_last && input.len() == g.channels * g.in_plane() && out_row > 0,
+            "hfloc.Depthwise3x3 {g:?}: int8 ends on an input of {} values",
+            input.len()
+        );
+        let (kernel, clamp) = (Kernel::best(), self.clamp());
+        let input = input.try_as_plain_ram()?;
+        let (floats, quantized) = match self.input_cast {
+            Some(_) => (&[][..], input.as_slice::<i8>()?),
+            None => (input.as_slice::<f32>()?, &[][..]),
+        };
+        let band_rows = (CAST_BAND_BYTES / (g.stride * in_row * 4).max(1)).max(1);
+        let in_scratch = match self.input_cast {
+            Some(_) => ((band_rows - 1) * g.stride + 3).min(g.in_h) * in_row,
+            None => 0,
+        };
+        // Output rows `first..first + count` into `out`, the input rows they read dequantised
+        // into `scratch` where the input is int8.
+        let band = |first: usize, count: usize, scratch: &mut [f32], out: &mut [f32]| {
+            let (top, end, pad_top) = kernel::band_rows(g.stride, g.in_h, first, first + count);
+            let band = Geometry {
+                in_h: end - top,
+                pad_top,
+                out_h: count,
+                ..g
+            };
+            let rows = match self.input_cast {
+                Some(Cast::Dequantize { scale, zero_point }) => {
+                    let q = &quantized[top * in_row..end * in_row];
+                    let rows = &mut scratch[..q.len()];
+                    Cast::run_dequantize(scale, zero_point, q, rows);
+                    &rows[..]
+                }
+                _ => &floats[top * in_row..end * in_row],
+            };
+            kernel.run_channel_last(&band, 0, rows, weights, bias, clamp, out);
+        };
+        // SAFETY: every element is written below (each row wholly, by one chunk).
+        let mut output =
+            unsafe { Tensor::uninitialized_dt(self.output_type(), &self.output_shape())? };
+        let mut view = output.try_as_plain_ram_mut()?;
+        let work = g.channels * g.out_plane() * 9;
+        let bands = |rows: usize| {
+            (0..rows)
+                .step_by(band_rows)
+                .map(move |r| (r, band_rows.min(rows - r)))
+        };
+        match self.output_cast {
+            Some(Cast::Quantize { scale, zero_point }) => {
+                let out = view.as_slice_mut::<i8>()?;
+                tract_linalg::multithread::par_chunks_mut(out, out_row, work, |first, rows| {
+                    with_cast_planes(in_scratch, band_rows * out_row, |dequantised, computed| {
+                        for (r, count) in bands(rows.len() / out_row) {
+                            let computed = &mut computed[..count * out_row];
+                            band(first + r, count, dequantised, computed);
+                            let out = &mut rows[r * out_row..][..count * out_row];
+                            Cast::run_quantize(scale, zero_point, computed, out);
+                        }
+                    });
+                    Ok(())
+                })?;
+            }
+            _ => {
+                let out = view.as_slice_mut::<f32>()?;
+                tract_linalg::multithread::par_chunks_mut(out, out_row, work, |first, rows| {
+                    with_cast_planes(in_scratch, 0, |dequantised, _| {
+                        for (r, count) in bands(rows.len() / out_row) {
+                            let out = &mut rows[r * out_row..][..count * out_row];
+                            band(first + r, count, dequantised, out);
+                        }
+                    });
+                    Ok(())
+                })?;
+            }
+        }
+        Ok(output)
+    }
+
     fn output_shape(&self) -> TVec<usize> {
         let g = &self.geometry;
         let mut shape: TVec<usize> = if self.channel_last {
@@ -185,8 +271,13 @@ impl Depthwise3x3 {
     }
 }
 
+/// A channel-last band's dequantised input rows are at most about this many bytes (at least one
+/// output row's), so they stay in L2 while the band's output rows read them.
+const CAST_BAND_BYTES: usize = 128 << 10;
+
 thread_local! {
-    /// Each thread's f32 planes for [`Depthwise3x3::eval_cast_planes`] (input, output): grown
+    /// Each thread's f32 planes for [`Depthwise3x3::eval_cast_planes`] and the rows of
+    /// [`Depthwise3x3::eval_cast_rows`] (input, output): grown
     /// to the largest plane once, then reused, so steady-state frames allocate nothing on any
     /// thread, tract's workers included.
     static CAST_PLANES: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
@@ -256,9 +347,12 @@ impl EvalOp for Depthwise3x3 {
                 weights.len(),
                 bias.len()
             );
-            return Ok(tvec!(
-                self.eval_cast_planes(&input, weights, bias)?.into_tvalue()
-            ));
+            let output = if self.channel_last {
+                self.eval_cast_rows(&input, weights, bias)?
+            } else {
+                self.eval_cast_planes(&input, weights, bias)?
+            };
+            return Ok(tvec!(output.into_tvalue()));
         }
         let (input, weights, bias) = (
             input.try_as_plain_ram()?.as_slice::<f32>()?,
@@ -496,7 +590,7 @@ pub fn fuse_depthwise(model: &mut TypedModel) -> TractResult<usize> {
     Ok(fused)
 }
 
-/// Has every channel-first [`Depthwise3x3`] of `model` absorb the dequantising [`Cast`] before
+/// Has every [`Depthwise3x3`] of `model` absorb the dequantising [`Cast`] before
 /// it and the quantising one after it (run after [`fuse_casts`]): an int8 network's depthwise
 /// convolutions then read and write int8. Returns how many nodes absorbed a cast. The
 /// dequantising node stays where something else reads its output.
@@ -507,7 +601,7 @@ pub fn fuse_depthwise_casts(model: &mut TypedModel) -> TractResult<usize> {
         let Some(op) = node.op_as::<Depthwise3x3>() else {
             continue;
         };
-        if op.channel_last || op.input_cast.is_some() || op.output_cast.is_some() {
+        if op.input_cast.is_some() || op.output_cast.is_some() {
             continue;
         }
         let producer = model.node(node.inputs[0].node);

@@ -14,8 +14,13 @@
 //! two columns wider than the output, so the taps are the rows of one product (K = 9 x C)
 //! with no im2col; the extra columns are dropped when the result is copied out.
 //!
-//! With more than one inference thread, a large product's output channels are split over
-//! tract's pool (`product_on_executor`).
+//! A 1x1 convolution reads and writes either layout ([`ChannelOrder`]): on x86 tract's
+//! decluttering leaves the network channel-first, on aarch64 it moves each depthwise
+//! convolution's activations channel-last (tract has a channel-last depthwise kernel there),
+//! so the expansions write channel-last and the projections read it.
+//!
+//! With more than one inference thread, a large product is split over tract's pool by pixels
+//! (`product_on_executor`).
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -25,7 +30,9 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 
 use super::padded_3x3_stride;
-use super::qkernel::{PackedWeights, QKernel, Rounding, Rows, Scales, packed_len};
+use super::qkernel::{
+    BLOCK_PIXELS, Output, PackedWeights, QKernel, Rounding, Rows, Scales, packed_len,
+};
 
 /// The shape of one quantised convolution. `kernel` is 1 (no padding, stride 1) or 3 (one pixel
 /// of padding, stride 1 or 2).
@@ -115,12 +122,22 @@ impl QGeometry {
     }
 }
 
-/// The fused operator. Inputs: the int8 activations, channel-first (`[C, H, W]`, optionally with
-/// a batch axis of 1); the weights packed by [`PackedWeights`] (`[O, K rounded up to 4]`); one
-/// requantisation multiplier (f32) and one offset (i32) per output channel.
+/// Where the channel axis of a convolution's activations is: before the pixel axes
+/// (`[C, H, W]`) or after them (`[H, W, C]`), either with a leading batch axis of 1.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ChannelOrder {
+    First,
+    Last,
+}
+
+/// The fused operator. Inputs: the int8 activations (a 3x3 convolution's channel-first, a 1x1's
+/// in its `input_order`); the weights packed by [`PackedWeights`] (`[O, K rounded up to 4]`);
+/// one requantisation multiplier (f32) and one offset (i32) per output channel.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct QConv {
     geometry: QGeometry,
+    input_order: ChannelOrder,
+    output_order: ChannelOrder,
     /// The input's zero point as an unsigned byte (`a0 + 128`).
     input_zero: u8,
     output_zero: i32,
@@ -138,8 +155,10 @@ impl Op for QConv {
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
-            "{:?}, kernel {:?}",
+            "{:?}, channels {:?} in, {:?} out, kernel {:?}",
             self.geometry,
+            self.input_order,
+            self.output_order,
             QKernel::best()
         )])
     }
@@ -190,11 +209,17 @@ impl EvalOp for QConv {
         let out = view.as_slice_mut::<i8>()?;
         let columns = g.columns();
         if g.kernel == 1 {
-            let rows = Rows::Signed {
-                data: input,
-                stride: columns,
+            let rows = match self.input_order {
+                ChannelOrder::First => Rows::Signed {
+                    data: input,
+                    stride: columns,
+                },
+                ChannelOrder::Last => Rows::PixelMajor {
+                    data: input,
+                    channels: g.in_channels,
+                },
             };
-            product_on_executor(weights, scales, rows, columns, out)?;
+            product_on_executor(weights, scales, rows, columns, out, self.output_order)?;
         } else {
             let mut planes = vec![0u8; g.phase_bytes()];
             g.fill_phase_planes(input, self.input_zero, &mut planes);
@@ -203,7 +228,14 @@ impl EvalOp for QConv {
                 starts: &self.tap_starts,
             };
             let mut wide = vec![0i8; g.out_channels * columns];
-            product_on_executor(weights, scales, rows, columns, &mut wide)?;
+            product_on_executor(
+                weights,
+                scales,
+                rows,
+                columns,
+                &mut wide,
+                ChannelOrder::First,
+            )?;
             let (out_h, out_w, row) = (g.out_h(), g.out_w(), g.phase_row());
             for (dst, src) in out
                 .chunks_exact_mut(out_w)
@@ -259,6 +291,8 @@ fn konst_values<T: Datum + Copy>(
 /// A quantised convolution [`QConv`] covers, read off a node.
 struct Candidate {
     geometry: QGeometry,
+    input_order: ChannelOrder,
+    output_order: ChannelOrder,
     /// `[O][K]`, row-major.
     weights: Vec<i8>,
     output_shape: TVec<usize>,
@@ -276,9 +310,24 @@ fn i8_values(tensor: &Tensor) -> Option<Vec<i8>> {
     )
 }
 
-/// A 1x1 convolution as tract declutters it: an int8 `EinSum` of channel-first activations
-/// (`[C, H, W]` or `[C]`, perhaps with a batch axis) and `[O, C]` weights, with per-tensor or
-/// per-channel quantisation inputs.
+/// Splits einsum axes `axes` around the channel axis `channel`: whether a batch axis `N` leads,
+/// where the channel axis is, and the pixel axes.
+fn channel_axis(axes: &str, channel: char) -> Option<(bool, ChannelOrder, &str)> {
+    let (batch, rest) = match axes.strip_prefix('N') {
+        Some(rest) => (true, rest),
+        None => (false, axes),
+    };
+    if let Some(pixels) = rest.strip_prefix(channel) {
+        Some((batch, ChannelOrder::First, pixels))
+    } else {
+        let pixels = rest.strip_suffix(channel)?;
+        Some((batch, ChannelOrder::Last, pixels))
+    }
+}
+
+/// A 1x1 convolution as tract declutters it: an int8 `EinSum` of activations (`[C, H, W]`,
+/// `[H, W, C]` or `[C]`, perhaps with a batch axis) and `[O, C]` weights into either layout,
+/// with per-tensor or per-channel quantisation inputs.
 fn pointwise_candidate(model: &TypedModel, node: &TypedNode) -> Option<Candidate> {
     let einsum = node.op_as::<EinSum>()?;
     if einsum.q_params != Some(i8::datum_type()) || node.inputs.len() != 9 {
@@ -288,36 +337,37 @@ fn pointwise_candidate(model: &TypedModel, node: &TypedNode) -> Option<Candidate
     let (inputs, output) = formula.split_once("->")?;
     let inputs: Vec<&str> = inputs.split(',').collect();
     let per_channel = |s: &str| s.is_empty() || s == "O";
-    // Channel-first: an optional batch axis, the channels, then the pixel axes, the same in
-    // the output (or none, where the global head's projection squeezes its 1x1 input).
-    let (batch, pixel_axes) = match inputs[0].strip_prefix('N') {
-        Some(rest) => (true, rest.strip_prefix('I')?),
-        None => (false, inputs[0].strip_prefix('I')?),
-    };
-    let output_axes = output.strip_prefix('N').unwrap_or(output);
-    let channel_first = inputs.len() == 9
+    let (batch, input_order, pixel_axes) = channel_axis(inputs[0], 'I')?;
+    let (_, output_order, output_pixels) = channel_axis(output, 'O')?;
+    // The same pixel axes in and out, or none out, where the global head's projection squeezes
+    // its 1x1 input.
+    let pointwise = inputs.len() == 9
         && !pixel_axes.contains(['I', 'O', 'N'])
         && inputs[1] == "OI"
         && inputs[2] == "O"
         && inputs[3..5].iter().all(|s| s.is_empty())
         && inputs[5..7].iter().all(|s| per_channel(s))
         && inputs[7..9].iter().all(|s| s.is_empty())
-        && (output_axes == "O" || output_axes.strip_prefix('O') == Some(pixel_axes));
-    if !channel_first {
+        && (output_pixels.is_empty() || output_pixels == pixel_axes);
+    if !pointwise {
         return None;
     }
     let input = model.outlet_fact(node.inputs[0]).ok()?;
-    let shape = input.shape.as_concrete()?;
-    let (c, pixels) = match (batch, shape) {
-        (true, [1, c, pixels @ ..]) | (false, [c, pixels @ ..]) => (*c, pixels),
+    let shape = match (batch, input.shape.as_concrete()?) {
+        (true, [1, rest @ ..]) => rest,
+        (false, shape) => shape,
         _ => return None,
     };
-    // An output without pixel axes (the projection's `NIHW->NO`) only where there is one pixel.
-    if output_axes == "O" && pixels.iter().product::<usize>() != 1 {
-        return None;
-    }
+    let (c, pixels) = match input_order {
+        ChannelOrder::First => shape.split_first()?,
+        ChannelOrder::Last => shape.split_last()?,
+    };
     // The pixels as one row of the product.
     let (h, w) = (1, pixels.iter().product::<usize>());
+    if output_pixels.is_empty() && w != 1 {
+        return None;
+    }
+    let c = *c;
     let weights = model.outlet_fact(node.inputs[1]).ok()?.konst.clone()?;
     let o = *weights.shape().first()?;
     if input.datum_type != i8::datum_type()
@@ -339,6 +389,8 @@ fn pointwise_candidate(model: &TypedModel, node: &TypedNode) -> Option<Candidate
             kernel: 1,
             stride: 1,
         },
+        input_order,
+        output_order,
         weights: i8_values(&weights)?,
         output_shape,
     })
@@ -388,6 +440,8 @@ fn full_3x3_candidate(model: &TypedModel, node: &TypedNode) -> Option<Candidate>
     }
     Some(Candidate {
         geometry,
+        input_order: ChannelOrder::First,
+        output_order: ChannelOrder::First,
         weights: i8_values(&weights)?,
         output_shape,
     })
@@ -466,15 +520,18 @@ fn requantisation(
 /// tract's pool costs tens of microseconds, and each share packs its input again.
 const PARALLEL_MACS: usize = 4 << 20;
 
-/// The product `out = weights x rows`, its output channels split evenly over tract's executor
-/// (as many shares as it has threads, each packing its own blocks into that thread's scratch;
-/// one share, on this thread, when tract runs single-threaded or the product is small).
+/// The product `out = weights x rows` in `order`, split evenly over tract's executor by
+/// pixels, whole packed blocks at a time: as many shares as it has threads, each packing only
+/// its own pixels into its thread's scratch (split by output channels, every share packed every
+/// pixel again); one share, on this thread, when tract runs single-threaded or the product is
+/// small.
 fn product_on_executor(
     weights: PackedWeights<'_>,
     scales: Scales<'_>,
     rows: Rows<'_>,
     columns: usize,
     out: &mut [i8],
+    order: ChannelOrder,
 ) -> TractResult<()> {
     use tract_linalg::multithread::{current_threading_element_threshold, par_chunks_mut};
     let macs = weights.out_channels * weights.k * columns;
@@ -485,21 +542,21 @@ fn product_on_executor(
     } else {
         0
     };
-    par_chunks_mut(out, columns.max(1), work, |first, share| {
-        let count = share.len() / columns.max(1);
-        let stride = weights.quads() * 4;
-        let weights = PackedWeights {
-            out_channels: count,
-            k: weights.k,
-            bytes: &weights.bytes[first * stride..][..count * stride],
-        };
-        let scales = Scales {
-            multipliers: &scales.multipliers[first..][..count],
-            offsets: &scales.offsets[first..][..count],
-            ..scales
-        };
+    let kernel = QKernel::best();
+    let out = match order {
+        ChannelOrder::First => Output::channel_first(out, columns),
+        ChannelOrder::Last => Output::channel_last(out, weights.out_channels),
+    };
+    // One zero-sized item per packed block (no allocation): the pool hands each share a run of
+    // blocks, whose pixels it alone writes.
+    let mut blocks = vec![(); columns.div_ceil(BLOCK_PIXELS)];
+    par_chunks_mut(&mut blocks, 1, work, |first, share| {
+        let p = first * BLOCK_PIXELS;
+        let count = (share.len() * BLOCK_PIXELS).min(columns - p);
+        // SAFETY: the shares' pixel ranges are disjoint, and `out` is not written meanwhile.
+        let mut out = unsafe { out.share(p) };
         with_packed(packed_len(weights.k), |packed| {
-            QKernel::best().run(weights, scales, rows, columns, packed, share)
+            kernel.run(weights, scales, rows.from_pixel(p), count, packed, &mut out)
         });
         Ok(())
     })
@@ -524,7 +581,7 @@ fn with_packed<R>(len: usize, f: impl FnOnce(&mut [u8]) -> R) -> R {
 
 /// Replaces every int8 1x1 and full 3x3 convolution of `model` (decluttered, not yet optimised)
 /// that [`QConv`] covers by one; returns how many it replaced. Does nothing on a CPU without
-/// a vector integer product the kernels use (AVX2 or AVX-512 VNNI), where tract's own
+/// a vector integer product the kernels use (AVX2, AVX-512 VNNI or `sdot`), where tract's own
 /// lowering stays.
 pub fn fuse_quantized_convolutions(model: &mut TypedModel) -> TractResult<usize> {
     if !QKernel::has_vector_product() {
@@ -560,6 +617,8 @@ pub fn rewrite_quantized_convolutions(model: &mut TypedModel) -> TractResult<usi
         let geometry = candidate.geometry;
         let op = QConv {
             geometry,
+            input_order: candidate.input_order,
+            output_order: candidate.output_order,
             input_zero,
             output_zero,
             rounding,

@@ -1,14 +1,17 @@
 //! The integer product of [`super::QConv`]: int8 activations times int8 weights into i32,
 //! requantised to int8 in the store.
 //!
-//! The product is `out[o][p] = requant(sum_k w[o][k] * (a[k][p] - a0))` over the channel-first
-//! activations `a` (`[K][P]`, one row per input channel, or per input channel and kernel tap).
-//! VNNI (`vpdpbusd`) multiplies unsigned by signed bytes, four along K per 32-bit lane, so the
+//! The product is `out[o][p] = requant(sum_k w[o][k] * (a[k][p] - a0))` over the activations
+//! `a` (K values per pixel: one per input channel, or per input channel and kernel tap, read
+//! channel-first or channel-last, [`Rows`]), stored in either layout ([`Output`]). VNNI
+//! (`vpdpbusd`) multiplies unsigned by signed bytes, four along K per 32-bit lane, so the
 //! activations are offset to unsigned (`u = a + 128`) and packed, a block of pixels at a time,
 //! into 16-pixel groups of four K values each; the offset and the zero point fold into one
-//! per-channel constant ([`Requant::offset`]). One pass of the packed block serves every output
-//! channel, and the result is scaled, rounded and saturated before it is stored, so no i32
-//! tensor is ever written (tract's lowering writes it and runs a dozen passes over it).
+//! per-channel constant ([`Requant::offset`]). aarch64's `sdot` multiplies signed bytes: it
+//! reads the same packing without the offset and adds it back per channel. One pass of the
+//! packed block serves every output channel, and the result is scaled, rounded and saturated
+//! before it is stored, so no i32 tensor is ever written (tract's lowering writes it and runs
+//! a dozen passes over it).
 
 /// Pixels packed at a time: the packed block (K x this many bytes; 288 KiB for the 3x3 head
 /// convolutions' K of 1,152) stays in L2 while every output channel reads it.
@@ -67,29 +70,149 @@ const REQUANT_BOUND: f64 = 512.0;
 /// Where the K rows of the product's activations are.
 #[derive(Debug, Clone, Copy)]
 pub enum Rows<'a> {
-    /// Row `k` is `data[k * stride..][..P]`, signed: offset to unsigned while packing (the input
-    /// of a 1x1 convolution, read in place).
+    /// Row `k` is `data[k * stride..][..P]`, signed (the channel-first input of a 1x1
+    /// convolution, read in place).
     Signed { data: &'a [i8], stride: usize },
-    /// Row `k` starts at `starts[k]` in `data`, already unsigned (the phase planes of a padded
-    /// input, [`super::qconv`]).
+    /// Row `k` starts at `starts[k]` in `data`, already offset to unsigned (the phase planes of
+    /// a padded input, [`super::qconv`]).
     Unsigned { data: &'a [u8], starts: &'a [usize] },
+    /// Pixel `p` holds its `channels` values at `data[p * channels..]`, signed (the
+    /// channel-last input of a 1x1 convolution, read in place; K is `channels`).
+    PixelMajor { data: &'a [i8], channels: usize },
 }
 
-impl Rows<'_> {
-    fn row(&self, k: usize, columns: usize) -> (&[u8], bool) {
+impl<'a> Rows<'a> {
+    /// Row `k`'s first `columns` values and whether they are signed (not [`Rows::PixelMajor`]).
+    fn row(&self, k: usize, columns: usize) -> (&'a [u8], bool) {
         match *self {
-            // SAFETY: i8 and u8 have the same size and alignment and every bit pattern is valid
-            // for both.
-            Rows::Signed { data, stride } => (
-                unsafe {
-                    std::slice::from_raw_parts(
-                        data[k * stride..][..columns].as_ptr().cast(),
-                        columns,
-                    )
-                },
-                true,
-            ),
+            Rows::Signed { data, stride } => (as_bytes(&data[k * stride..][..columns]), true),
             Rows::Unsigned { data, starts } => (&data[starts[k]..][..columns], false),
+            Rows::PixelMajor { .. } => unreachable!("pixel-major rows are packed by pixel"),
+        }
+    }
+
+    /// The same rows from pixel `p` on: a share of the product's columns.
+    pub fn from_pixel(self, p: usize) -> Self {
+        match self {
+            Rows::Signed { data, stride } => Rows::Signed {
+                data: &data[p..],
+                stride,
+            },
+            Rows::Unsigned { data, starts } => Rows::Unsigned {
+                data: &data[p..],
+                starts,
+            },
+            Rows::PixelMajor { data, channels } => Rows::PixelMajor {
+                data: &data[p * channels..],
+                channels,
+            },
+        }
+    }
+}
+
+/// Signed bytes read as unsigned ones, in place.
+fn as_bytes(values: &[i8]) -> &[u8] {
+    // SAFETY: i8 and u8 have the same size and alignment and every bit pattern is valid for
+    // both.
+    unsafe { std::slice::from_raw_parts(values.as_ptr().cast(), values.len()) }
+}
+
+/// Where the product's int8 values go: channel `o`'s value at pixel `p` is element
+/// `o * channel_stride + p * pixel_stride`, so one kernel writes either layout. Held as a
+/// pointer, so that the threads of one product can each write their own pixels of it
+/// ([`Output::share`]).
+#[derive(Debug)]
+pub struct Output<'a> {
+    data: *mut i8,
+    len: usize,
+    channel_stride: usize,
+    pixel_stride: usize,
+    values: std::marker::PhantomData<&'a mut [i8]>,
+}
+
+// SAFETY: an `Output` is a mutable borrow of i8 values (or, from `share`, of the pixels one
+// thread alone writes), which may move to and be used from another thread.
+unsafe impl Send for Output<'_> {}
+// SAFETY: as above; every write goes through `&mut self`.
+unsafe impl Sync for Output<'_> {}
+
+impl<'a> Output<'a> {
+    fn new(data: &'a mut [i8], channel_stride: usize, pixel_stride: usize) -> Self {
+        Self {
+            data: data.as_mut_ptr(),
+            len: data.len(),
+            channel_stride,
+            pixel_stride,
+            values: std::marker::PhantomData,
+        }
+    }
+
+    /// `[O][columns]`.
+    pub fn channel_first(data: &'a mut [i8], columns: usize) -> Self {
+        Self::new(data, columns, 1)
+    }
+
+    /// `[columns][channels]`.
+    pub fn channel_last(data: &'a mut [i8], channels: usize) -> Self {
+        Self::new(data, 1, channels)
+    }
+
+    /// The same output from pixel `p` on.
+    ///
+    /// # Safety
+    /// While shares live, each is written only at pixels no other share writes, and `self` is
+    /// not written.
+    pub unsafe fn share(&self, p: usize) -> Output<'a> {
+        let offset = (p * self.pixel_stride).min(self.len);
+        Output {
+            // SAFETY: `offset` is within the values (or one past them).
+            data: unsafe { self.data.add(offset) },
+            len: self.len - offset,
+            ..*self
+        }
+    }
+
+    /// Whether every `(o, p)` with `o < channels`, `p < columns` lies in the values.
+    fn holds(&self, channels: usize, columns: usize) -> bool {
+        channels == 0
+            || columns == 0
+            || (channels - 1) * self.channel_stride + (columns - 1) * self.pixel_stride < self.len
+    }
+
+    /// Channel `o`'s pixels `p..p + len`, where they are contiguous (channel-first).
+    ///
+    /// # Panics
+    /// Where they are not all within the values.
+    fn contiguous(&mut self, o: usize, p: usize, len: usize) -> Option<&mut [i8]> {
+        if self.pixel_stride != 1 {
+            return None;
+        }
+        let start = o * self.channel_stride + p;
+        assert!(
+            start + len <= self.len,
+            "hfloc QConv output: {start} + {len} past {}",
+            self.len
+        );
+        // SAFETY: within the values (asserted), and no other share writes these pixels.
+        Some(unsafe { std::slice::from_raw_parts_mut(self.data.add(start), len) })
+    }
+
+    /// `values` as channel `o`'s pixels from `p` on.
+    fn store(&mut self, o: usize, p: usize, values: &[i8]) {
+        if let Some(dst) = self.contiguous(o, p, values.len()) {
+            dst.copy_from_slice(values);
+            return;
+        }
+        let base = o * self.channel_stride + p * self.pixel_stride;
+        for (i, &v) in values.iter().enumerate() {
+            let index = base + i * self.pixel_stride;
+            assert!(
+                index < self.len,
+                "hfloc QConv output: {index} past {}",
+                self.len
+            );
+            // SAFETY: within the values (asserted), and no other share writes this pixel.
+            unsafe { self.data.add(index).write(v) };
         }
     }
 }
@@ -166,6 +289,10 @@ pub enum QKernel {
     /// (x86_64, detected at run time).
     #[cfg(target_arch = "x86_64")]
     Avx2,
+    /// `sdot` (FEAT_DotProd: Cortex-A55, A76 and later) on signed bytes, 4 channels x 16
+    /// pixels per step (aarch64, detected at run time).
+    #[cfg(target_arch = "aarch64")]
+    Sdot,
 }
 
 impl QKernel {
@@ -183,12 +310,16 @@ impl QKernel {
         if std::arch::is_x86_feature_detected!("avx2") {
             return Self::Avx2;
         }
+        #[cfg(target_arch = "aarch64")]
+        if std::arch::is_aarch64_feature_detected!("dotprod") {
+            return Self::Sdot;
+        }
         Self::Portable
     }
 
     /// Every kernel this CPU runs, portable first (the tests and the bench run each).
     pub fn available() -> Vec<Self> {
-        #[allow(unused_mut)] // no vector kernel outside x86_64
+        #[allow(unused_mut)] // no vector kernel outside x86_64 and aarch64
         let mut kernels = vec![Self::Portable];
         #[cfg(target_arch = "x86_64")]
         {
@@ -198,6 +329,10 @@ impl QKernel {
             if Self::best() == Self::Avx512Vnni {
                 kernels.push(Self::Avx512Vnni);
             }
+        }
+        #[cfg(target_arch = "aarch64")]
+        if Self::best() == Self::Sdot {
+            kernels.push(Self::Sdot);
         }
         kernels
     }
@@ -216,16 +351,27 @@ impl QKernel {
             Self::Avx512Vnni if Self::best() != Self::Avx512Vnni => Self::Portable,
             #[cfg(target_arch = "x86_64")]
             Self::Avx2 if !std::arch::is_x86_feature_detected!("avx2") => Self::Portable,
+            #[cfg(target_arch = "aarch64")]
+            Self::Sdot if Self::best() != Self::Sdot => Self::Portable,
             kernel => kernel,
         }
     }
 
-    /// `out[o][p]` for `p < columns`, row-major `[O][columns]`; `packed` is scratch of at
-    /// least [`packed_len`] bytes.
+    /// Whether the kernel multiplies signed activations (`sdot`) rather than the unsigned
+    /// `a + 128` (`vpdpbusd`, and the others on the same packed bytes).
+    fn packs_signed(self) -> bool {
+        #[cfg(target_arch = "aarch64")]
+        if self == Self::Sdot {
+            return true;
+        }
+        false
+    }
+
+    /// Channel `o`'s value at pixel `p < columns` into `out`; `packed` is scratch of at least
+    /// [`packed_len`] bytes.
     ///
     /// # Panics
     /// If a slice is shorter than the shapes need (a caller's bug).
-    #[allow(clippy::too_many_arguments)] // the plain arguments of a kernel, kept flat on purpose
     pub fn run(
         self,
         weights: PackedWeights<'_>,
@@ -233,18 +379,18 @@ impl QKernel {
         rows: Rows<'_>,
         columns: usize,
         packed: &mut [u8],
-        out: &mut [i8],
+        out: &mut Output<'_>,
     ) {
         let (o_count, quads) = (weights.out_channels, weights.quads());
         assert!(
             scales.multipliers.len() == o_count
                 && scales.offsets.len() == o_count
                 && weights.bytes.len() >= o_count * quads * 4
-                && out.len() >= o_count * columns
+                && out.holds(o_count, columns)
                 && packed.len() >= packed_len(weights.k),
             "hfloc QConv kernel: {o_count} channels, {columns} columns, {} scales, {} out, {} packed",
             scales.multipliers.len(),
-            out.len(),
+            out.len,
             packed.len()
         );
         let kernel = self.checked();
@@ -252,23 +398,31 @@ impl QKernel {
             let n = BLOCK_PIXELS.min(columns - p0);
             let groups = n.div_ceil(GROUP).next_multiple_of(2);
             let block = &mut packed[..groups * quads * QUAD_BYTES];
-            pack(&rows, weights.k, p0, n, groups, block);
+            pack(
+                &rows,
+                weights.k,
+                p0,
+                n,
+                groups,
+                block,
+                kernel.packs_signed(),
+            );
             match kernel {
-                QKernel::Portable => {
-                    portable_block(weights, scales, block, groups, p0, n, columns, out)
-                }
+                QKernel::Portable => portable_block(weights, scales, block, groups, p0, n, out),
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: `checked` returned this kernel only where the CPU has AVX-512 F, BW,
                 // VL and VNNI; the slices are long enough (asserted above and by `pack`).
                 QKernel::Avx512Vnni => unsafe {
-                    vnni::block(weights, scales, block, groups, p0, n, columns, out)
+                    vnni::block(weights, scales, block, groups, p0, n, out)
                 },
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: `checked` returned this kernel only where the CPU has AVX2; the slices
                 // are long enough (asserted above and by `pack`).
-                QKernel::Avx2 => unsafe {
-                    avx2::block(weights, scales, block, groups, p0, n, columns, out)
-                },
+                QKernel::Avx2 => unsafe { avx2::block(weights, scales, block, groups, p0, n, out) },
+                #[cfg(target_arch = "aarch64")]
+                // SAFETY: `checked` returned this kernel only where the CPU has FEAT_DotProd;
+                // the slices are long enough (asserted above and by `pack`).
+                QKernel::Sdot => unsafe { sdot::block(weights, scales, block, groups, p0, n, out) },
             }
         }
     }
@@ -276,7 +430,7 @@ impl QKernel {
 
 /// The output channels in tiles of at most `rows`, as `(first channel, count)`: the vector
 /// kernels' steps.
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 fn channel_tiles(o_count: usize, rows: usize) -> impl Iterator<Item = (usize, usize)> {
     (0..o_count)
         .step_by(rows)
@@ -289,18 +443,30 @@ pub fn packed_len(k: usize) -> usize {
 }
 
 /// Packs columns `p0..p0 + n` of the rows into `groups` 16-pixel groups, each `quads` quads
-/// of 64 bytes (`[pixel][4 K values]`).
-fn pack(rows: &Rows<'_>, k: usize, p0: usize, n: usize, groups: usize, block: &mut [u8]) {
+/// of 64 bytes (`[pixel][4 K values]`), signed where `signed` is set, else offset to unsigned.
+fn pack(
+    rows: &Rows<'_>,
+    k: usize,
+    p0: usize,
+    n: usize,
+    groups: usize,
+    block: &mut [u8],
+    signed: bool,
+) {
+    if let Rows::PixelMajor { data, channels } = *rows {
+        return pack_pixel_major(&data[p0 * channels..], channels, k, n, block, signed);
+    }
     // Rows past K meet zero weights and pixels past `n` are never stored, so what the block
     // holds there from an earlier block does not matter.
     static ZEROS: [u8; BLOCK_PIXELS] = [0; BLOCK_PIXELS];
+    let flip = |row_signed: bool| if row_signed == signed { 0 } else { 0x80 };
     let quads = k.div_ceil(4);
     for q in 0..quads {
-        let mut quad: [(&[u8], bool); 4] = [(&ZEROS[..n], false); 4];
+        let mut quad: [(&[u8], u8); 4] = [(&ZEROS[..n], 0); 4];
         for (j, row) in quad.iter_mut().enumerate() {
             if 4 * q + j < k {
-                let (data, signed) = rows.row(4 * q + j, p0 + n);
-                *row = (&data[p0..], signed);
+                let (data, row_signed) = rows.row(4 * q + j, p0 + n);
+                *row = (&data[p0..], flip(row_signed));
             }
         }
         for g in 0..groups {
@@ -310,33 +476,70 @@ fn pack(rows: &Rows<'_>, k: usize, p0: usize, n: usize, groups: usize, block: &m
                 continue;
             }
             let count = GROUP.min(n - first);
-            #[cfg(target_arch = "x86_64")]
             if count == GROUP && quad.iter().all(|(r, _)| r.len() >= first + GROUP) {
-                let src = quad.map(|(r, signed)| (&r[first..first + GROUP], signed));
+                let src = quad.map(|(r, flip)| (&r[first..first + GROUP], flip));
+                #[cfg(target_arch = "x86_64")]
                 transpose_quad_sse2(src, dst);
+                #[cfg(target_arch = "aarch64")]
+                transpose_quad_neon(src, dst);
+                #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
                 continue;
             }
-            for (j, (row, signed)) in quad.iter().enumerate() {
+            for (j, (row, flip)) in quad.iter().enumerate() {
                 for (i, &v) in row.iter().skip(first).take(count).enumerate() {
-                    dst[i * 4 + j] = if *signed { v ^ 0x80 } else { v };
+                    dst[i * 4 + j] = v ^ flip;
                 }
             }
         }
     }
 }
 
-/// Interleaves four 16-byte rows into `[pixel][row]` order (and offsets signed bytes to
-/// unsigned): two rounds of byte and word unpacking, SSE2, which every x86_64 has.
+/// [`pack`] for channel-last activations: each pixel's K values are already consecutive, so
+/// each quad is one 32-bit word copied into its group (`data` starts at the block's first
+/// pixel).
+fn pack_pixel_major(
+    data: &[i8],
+    channels: usize,
+    k: usize,
+    n: usize,
+    block: &mut [u8],
+    signed: bool,
+) {
+    let flip = if signed { 0 } else { 0x8080_8080u32 };
+    let quads = k.div_ceil(4);
+    let whole = k / 4;
+    for (i, pixel) in data.chunks(channels).take(n).enumerate() {
+        let pixel = as_bytes(&pixel[..k]);
+        let group = &mut block[(i / GROUP) * quads * QUAD_BYTES + (i % GROUP) * 4..];
+        for (q, word) in pixel.chunks_exact(4).enumerate() {
+            let word = u32::from_ne_bytes([word[0], word[1], word[2], word[3]]) ^ flip;
+            group[q * QUAD_BYTES..][..4].copy_from_slice(&word.to_ne_bytes());
+        }
+        if whole < quads {
+            // The last quad's values past K meet zero weights.
+            let mut word = [0u8; 4];
+            word[..k - 4 * whole].copy_from_slice(&pixel[4 * whole..]);
+            let word = u32::from_ne_bytes(word) ^ flip;
+            group[whole * QUAD_BYTES..][..4].copy_from_slice(&word.to_ne_bytes());
+        }
+    }
+}
+
+/// Interleaves four 16-byte rows into `[pixel][row]` order, each row XORed with its byte (the
+/// offset between signed and unsigned, or 0): two rounds of byte and word unpacking, SSE2,
+/// which every x86_64 has.
 #[cfg(target_arch = "x86_64")]
-fn transpose_quad_sse2(src: [(&[u8], bool); 4], dst: &mut [u8]) {
+fn transpose_quad_sse2(src: [(&[u8], u8); 4], dst: &mut [u8]) {
     use std::arch::x86_64::*;
     debug_assert!(src.iter().all(|(r, _)| r.len() == GROUP) && dst.len() == QUAD_BYTES);
     // SAFETY: SSE2 is part of x86_64; each load reads 16 bytes of a 16-byte slice and each store
     // writes 16 of `dst`'s 64 bytes.
     unsafe {
-        let load = |(r, signed): (&[u8], bool)| {
-            let offset = _mm_set1_epi8(if signed { i8::MIN } else { 0 });
-            _mm_xor_si128(_mm_loadu_si128(r.as_ptr().cast()), offset)
+        let load = |(r, flip): (&[u8], u8)| {
+            _mm_xor_si128(
+                _mm_loadu_si128(r.as_ptr().cast()),
+                _mm_set1_epi8(flip as i8),
+            )
         };
         let (r0, r1, r2, r3) = (load(src[0]), load(src[1]), load(src[2]), load(src[3]));
         let (lo01, hi01) = (_mm_unpacklo_epi8(r0, r1), _mm_unpackhi_epi8(r0, r1));
@@ -353,8 +556,21 @@ fn transpose_quad_sse2(src: [(&[u8], bool); 4], dst: &mut [u8]) {
     }
 }
 
+/// [`transpose_quad_sse2`] on NEON, which every aarch64 has: one interleaving store (`st4`).
+#[cfg(target_arch = "aarch64")]
+fn transpose_quad_neon(src: [(&[u8], u8); 4], dst: &mut [u8]) {
+    use std::arch::aarch64::*;
+    debug_assert!(src.iter().all(|(r, _)| r.len() == GROUP) && dst.len() == QUAD_BYTES);
+    // SAFETY: NEON is part of aarch64; each load reads 16 bytes of a 16-byte slice and the
+    // store writes `dst`'s 64 bytes.
+    unsafe {
+        let load = |(r, flip): (&[u8], u8)| veorq_u8(vld1q_u8(r.as_ptr()), vdupq_n_u8(flip));
+        let rows = uint8x16x4_t(load(src[0]), load(src[1]), load(src[2]), load(src[3]));
+        vst4q_u8(dst.as_mut_ptr(), rows);
+    }
+}
+
 /// The portable product of one packed block.
-#[allow(clippy::too_many_arguments)]
 fn portable_block(
     weights: PackedWeights<'_>,
     scales: Scales<'_>,
@@ -362,8 +578,7 @@ fn portable_block(
     groups: usize,
     p0: usize,
     n: usize,
-    columns: usize,
-    out: &mut [i8],
+    out: &mut Output<'_>,
 ) {
     let quads = weights.quads();
     for o in 0..weights.out_channels {
@@ -378,13 +593,13 @@ fn portable_block(
                     }
                 }
             }
-            for (i, sum) in sums.iter().enumerate() {
-                let p = g * GROUP + i;
-                if p < n {
-                    out[o * columns + p0 + p] =
-                        requant(*sum, scales.channel(o), scales.output_zero, scales.rounding);
-                }
+            let first = g * GROUP;
+            if first >= n {
+                continue;
             }
+            let values = sums
+                .map(|sum| requant(sum, scales.channel(o), scales.output_zero, scales.rounding));
+            out.store(o, p0 + first, &values[..GROUP.min(n - first)]);
         }
     }
 }
@@ -393,7 +608,7 @@ fn portable_block(
 mod vnni {
     use std::arch::x86_64::*;
 
-    use super::{GROUP, PackedWeights, QUAD_BYTES, REQUANT_BOUND, Scales};
+    use super::{GROUP, Output, PackedWeights, QUAD_BYTES, REQUANT_BOUND, Scales};
 
     /// Output channels per step.
     const ROWS: usize = 8;
@@ -403,9 +618,8 @@ mod vnni {
     ///
     /// # Safety
     /// The CPU has AVX-512 F, BW, VL and VNNI; `block` holds `groups` (even) packed groups of
-    /// `weights.quads()` quads; `out` holds `[O][columns]` with `p0 + n <= columns`.
+    /// `weights.quads()` quads; `out` holds every channel's pixels `p0..p0 + n`.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
-    #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn block(
         weights: PackedWeights<'_>,
         scales: Scales<'_>,
@@ -413,8 +627,7 @@ mod vnni {
         groups: usize,
         p0: usize,
         n: usize,
-        columns: usize,
-        out: &mut [i8],
+        out: &mut Output<'_>,
     ) {
         let quads = weights.quads();
         let o_count = weights.out_channels;
@@ -427,14 +640,14 @@ mod vnni {
             // SAFETY (all calls): the bounds asserted above; the CPU features of this function.
             unsafe {
                 match rows {
-                    8 => tile::<8>(weights, scales, block, groups, o0, p0, n, columns, out),
-                    7 => tile::<7>(weights, scales, block, groups, o0, p0, n, columns, out),
-                    6 => tile::<6>(weights, scales, block, groups, o0, p0, n, columns, out),
-                    5 => tile::<5>(weights, scales, block, groups, o0, p0, n, columns, out),
-                    4 => tile::<4>(weights, scales, block, groups, o0, p0, n, columns, out),
-                    3 => tile::<3>(weights, scales, block, groups, o0, p0, n, columns, out),
-                    2 => tile::<2>(weights, scales, block, groups, o0, p0, n, columns, out),
-                    _ => tile::<1>(weights, scales, block, groups, o0, p0, n, columns, out),
+                    8 => tile::<8>(weights, scales, block, groups, o0, p0, n, out),
+                    7 => tile::<7>(weights, scales, block, groups, o0, p0, n, out),
+                    6 => tile::<6>(weights, scales, block, groups, o0, p0, n, out),
+                    5 => tile::<5>(weights, scales, block, groups, o0, p0, n, out),
+                    4 => tile::<4>(weights, scales, block, groups, o0, p0, n, out),
+                    3 => tile::<3>(weights, scales, block, groups, o0, p0, n, out),
+                    2 => tile::<2>(weights, scales, block, groups, o0, p0, n, out),
+                    _ => tile::<1>(weights, scales, block, groups, o0, p0, n, out),
                 }
             }
         }
@@ -454,8 +667,7 @@ mod vnni {
         o0: usize,
         p0: usize,
         n: usize,
-        columns: usize,
-        out: &mut [i8],
+        out: &mut Output<'_>,
     ) {
         let quads = weights.quads();
         let w = weights.bytes[o0 * quads * 4..].as_ptr().cast::<u8>();
@@ -529,14 +741,20 @@ mod vnni {
                     };
                     let rounded = _mm512_add_epi32(scaled, zero);
                     let bytes = _mm512_cvtsepi32_epi8(rounded);
-                    let dst = out[o * columns + p0 + first..][..count].as_mut_ptr();
-                    let mask: __mmask16 = if count == GROUP {
-                        !0
+                    if let Some(dst) = out.contiguous(o, p0 + first, count) {
+                        let mask: __mmask16 = if count == GROUP {
+                            !0
+                        } else {
+                            (1u16 << count) - 1
+                        };
+                        // SAFETY: `count` bytes from `dst` lie in `out`.
+                        unsafe { _mm_mask_storeu_epi8(dst.as_mut_ptr().cast(), mask, bytes) };
                     } else {
-                        (1u16 << count) - 1
-                    };
-                    // SAFETY: `count` bytes from `dst` lie in `out`.
-                    unsafe { _mm_mask_storeu_epi8(dst.cast(), mask, bytes) };
+                        let mut values = [0i8; GROUP];
+                        // SAFETY: `values` holds 16 bytes.
+                        unsafe { _mm_storeu_si128(values.as_mut_ptr().cast(), bytes) };
+                        out.store(o, p0 + first, &values[..count]);
+                    }
                 }
             }
             g += 2;
@@ -548,7 +766,7 @@ mod vnni {
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::{GROUP, PackedWeights, QUAD_BYTES, REQUANT_BOUND, Scales};
+    use super::{GROUP, Output, PackedWeights, QUAD_BYTES, REQUANT_BOUND, Scales};
 
     /// Output channels per step: 3 x 4 accumulators, one activation and 3 weight registers
     /// fill the 16 AVX2 registers.
@@ -558,9 +776,8 @@ mod avx2 {
     ///
     /// # Safety
     /// The CPU has AVX2; `block` holds `groups` packed groups of `weights.quads()` quads; `out`
-    /// holds `[O][columns]` with `p0 + n <= columns`.
+    /// holds every channel's pixels `p0..p0 + n`.
     #[target_feature(enable = "avx2")]
-    #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn block(
         weights: PackedWeights<'_>,
         scales: Scales<'_>,
@@ -568,8 +785,7 @@ mod avx2 {
         groups: usize,
         p0: usize,
         n: usize,
-        columns: usize,
-        out: &mut [i8],
+        out: &mut Output<'_>,
     ) {
         let quads = weights.quads();
         let o_count = weights.out_channels;
@@ -581,9 +797,9 @@ mod avx2 {
             // SAFETY (all calls): the bounds asserted above; the CPU feature of this function.
             unsafe {
                 match rows {
-                    3 => tile::<3>(weights, scales, block, groups, o0, p0, n, columns, out),
-                    2 => tile::<2>(weights, scales, block, groups, o0, p0, n, columns, out),
-                    _ => tile::<1>(weights, scales, block, groups, o0, p0, n, columns, out),
+                    3 => tile::<3>(weights, scales, block, groups, o0, p0, n, out),
+                    2 => tile::<2>(weights, scales, block, groups, o0, p0, n, out),
+                    _ => tile::<1>(weights, scales, block, groups, o0, p0, n, out),
                 }
             }
         }
@@ -605,8 +821,7 @@ mod avx2 {
         o0: usize,
         p0: usize,
         n: usize,
-        columns: usize,
-        out: &mut [i8],
+        out: &mut Output<'_>,
     ) {
         let quads = weights.quads();
         let w = weights.bytes[o0 * quads * 4..].as_ptr();
@@ -659,15 +874,17 @@ mod avx2 {
                     _mm256_castsi256_si128(words),
                     _mm256_extracti128_si256::<1>(words),
                 );
-                let dst = &mut out[o * columns + p0 + first..][..count];
-                if count == GROUP {
+                match out.contiguous(o, p0 + first, count) {
                     // SAFETY: `dst` holds 16 bytes.
-                    unsafe { _mm_storeu_si128(dst.as_mut_ptr().cast(), bytes) };
-                } else {
-                    let mut tail = [0i8; GROUP];
-                    // SAFETY: `tail` holds 16 bytes.
-                    unsafe { _mm_storeu_si128(tail.as_mut_ptr().cast(), bytes) };
-                    dst.copy_from_slice(&tail[..count]);
+                    Some(dst) if count == GROUP => unsafe {
+                        _mm_storeu_si128(dst.as_mut_ptr().cast(), bytes)
+                    },
+                    _ => {
+                        let mut values = [0i8; GROUP];
+                        // SAFETY: `values` holds 16 bytes.
+                        unsafe { _mm_storeu_si128(values.as_mut_ptr().cast(), bytes) };
+                        out.store(o, p0 + first, &values[..count]);
+                    }
                 }
             }
         }
@@ -709,6 +926,192 @@ mod avx2 {
             }
         };
         _mm256_add_epi32(scaled, _mm256_set1_epi32(scales.output_zero))
+    }
+}
+
+#[cfg(target_arch = "aarch64")]
+mod sdot {
+    use std::arch::aarch64::*;
+
+    use hfloc_core::sdot::sdot_lane;
+
+    use super::{GROUP, Output, PackedWeights, QUAD_BYTES, REQUANT_BOUND, Rounding, Scales};
+
+    /// Output channels per step: 4 x 4 accumulators of 4 pixels, 4 activation and 4 weight
+    /// registers, 24 of the 32.
+    const ROWS: usize = 4;
+
+    /// The `sdot` product of one packed block, a 16-pixel group and 4 channels at a time.
+    ///
+    /// # Safety
+    /// The CPU has FEAT_DotProd; `block` holds `groups` groups of `weights.quads()` quads,
+    /// packed signed; `out` holds every channel's pixels `p0..p0 + n`.
+    #[target_feature(enable = "neon,dotprod")]
+    pub(super) unsafe fn block(
+        weights: PackedWeights<'_>,
+        scales: Scales<'_>,
+        block: &[u8],
+        groups: usize,
+        p0: usize,
+        n: usize,
+        out: &mut Output<'_>,
+    ) {
+        let quads = weights.quads();
+        let o_count = weights.out_channels;
+        assert!(
+            block.len() >= groups * quads * QUAD_BYTES
+                && weights.bytes.len() >= o_count * quads * 4
+        );
+        for (o0, rows) in super::channel_tiles(o_count, ROWS) {
+            // SAFETY (all calls): the bounds asserted above; the CPU feature of this function.
+            unsafe {
+                match rows {
+                    4 => tile::<4>(weights, scales, block, groups, o0, p0, n, out),
+                    3 => tile::<3>(weights, scales, block, groups, o0, p0, n, out),
+                    2 => tile::<2>(weights, scales, block, groups, o0, p0, n, out),
+                    _ => tile::<1>(weights, scales, block, groups, o0, p0, n, out),
+                }
+            }
+        }
+    }
+
+    /// Channels `o0..o0 + R` of one block. One weight register holds four quads of one
+    /// channel, so `sdot` by element (`w.4b[j]`) multiplies four pixels' quad `j` by it; a
+    /// packed quad's 64 bytes are four such pixel registers. `sdot` multiplies signed bytes,
+    /// so each sum gains `128 x` the channel's weight sum to be the unsigned product the
+    /// offsets expect (`super::Requant::offset`).
+    ///
+    /// # Safety
+    /// As [`block`], and `o0 + R <= O`.
+    #[target_feature(enable = "neon,dotprod")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile<const R: usize>(
+        weights: PackedWeights<'_>,
+        scales: Scales<'_>,
+        block: &[u8],
+        groups: usize,
+        o0: usize,
+        p0: usize,
+        n: usize,
+        out: &mut Output<'_>,
+    ) {
+        let quads = weights.quads();
+        let stride = quads * 4;
+        let channel = |r: usize| &weights.bytes[(o0 + r) * stride..][..stride];
+        let corrections: [i32; R] =
+            std::array::from_fn(|r| 128 * channel(r).iter().map(|&w| w as i32).sum::<i32>());
+        let w: [*const i8; R] = std::array::from_fn(|r| channel(r).as_ptr());
+        for g in 0..groups {
+            let first = g * GROUP;
+            if first >= n {
+                break;
+            }
+            let mut acc = [[vdupq_n_s32(0); 4]; R];
+            // Raw pointers stepped with `wrapping_add`, as in the x86 kernels.
+            let mut a = block[g * quads * QUAD_BYTES..].as_ptr().cast::<i8>();
+            let mut q = 0;
+            while q + 4 <= quads {
+                // SAFETY: quads `q..q + 4` of group `g` lie in `block`; bytes `4q..4q + 16` of
+                // each channel's row lie in the weights (bounds asserted by `block`).
+                unsafe {
+                    let wv: [int8x16_t; R] =
+                        std::array::from_fn(|r| vld1q_s8(w[r].wrapping_add(4 * q)));
+                    quad::<0, R>(&mut acc, a, &wv);
+                    quad::<1, R>(&mut acc, a.wrapping_add(QUAD_BYTES), &wv);
+                    quad::<2, R>(&mut acc, a.wrapping_add(2 * QUAD_BYTES), &wv);
+                    quad::<3, R>(&mut acc, a.wrapping_add(3 * QUAD_BYTES), &wv);
+                }
+                a = a.wrapping_add(4 * QUAD_BYTES);
+                q += 4;
+            }
+            while q < quads {
+                // SAFETY: quad `q` of group `g` lies in `block`, word `q` of each channel's
+                // row in the weights.
+                unsafe {
+                    let wv: [int8x16_t; R] = std::array::from_fn(|r| {
+                        let word = w[r].wrapping_add(4 * q).cast::<i32>().read_unaligned();
+                        vreinterpretq_s8_s32(vdupq_n_s32(word))
+                    });
+                    quad::<0, R>(&mut acc, a, &wv);
+                }
+                a = a.wrapping_add(QUAD_BYTES);
+                q += 1;
+            }
+            let count = GROUP.min(n - first);
+            for (r, acc) in acc.iter().enumerate() {
+                let o = o0 + r;
+                let sums = acc.map(|sum| vaddq_s32(sum, vdupq_n_s32(corrections[r])));
+                let [a, b, c, d] = sums.map(|sum| requantise(sum, scales, o));
+                let words = [
+                    vcombine_s16(vqmovn_s32(a), vqmovn_s32(b)),
+                    vcombine_s16(vqmovn_s32(c), vqmovn_s32(d)),
+                ];
+                let bytes = vcombine_s8(vqmovn_s16(words[0]), vqmovn_s16(words[1]));
+                match out.contiguous(o, p0 + first, count) {
+                    // SAFETY: `dst` holds 16 bytes.
+                    Some(dst) if count == GROUP => unsafe { vst1q_s8(dst.as_mut_ptr(), bytes) },
+                    _ => {
+                        let mut values = [0i8; GROUP];
+                        // SAFETY: `values` holds 16 bytes.
+                        unsafe { vst1q_s8(values.as_mut_ptr(), bytes) };
+                        out.store(o, p0 + first, &values[..count]);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Each channel's four pixel registers gain quad `J` of the channel's weight register
+    /// times the four pixels' quads at `a` (64 bytes).
+    ///
+    /// # Safety
+    /// `a` points at 64 readable bytes.
+    #[target_feature(enable = "neon,dotprod")]
+    #[inline]
+    unsafe fn quad<const J: i32, const R: usize>(
+        acc: &mut [[int32x4_t; 4]; R],
+        a: *const i8,
+        wv: &[int8x16_t; R],
+    ) {
+        // SAFETY: the 64 bytes the caller vouches for.
+        let pixels = unsafe { vld1q_s8_x4(a) };
+        let pixels = [pixels.0, pixels.1, pixels.2, pixels.3];
+        for (acc, wv) in acc.iter_mut().zip(wv) {
+            for (acc, pixels) in acc.iter_mut().zip(&pixels) {
+                *acc = sdot_lane::<J>(*acc, *pixels, *wv);
+            }
+        }
+    }
+
+    /// Four sums of channel `o` requantised as `super::requant` does, before saturation to
+    /// int8; `fcvtns` rounds to nearest even.
+    #[target_feature(enable = "neon")]
+    #[inline]
+    fn requantise(sum: int32x4_t, scales: Scales<'_>, o: usize) -> int32x4_t {
+        let sum = vaddq_s32(sum, vdupq_n_s32(scales.offsets[o]));
+        let scaled = match scales.rounding {
+            Rounding::F32Product => {
+                let bound = REQUANT_BOUND as f32;
+                let product = vmulq_f32(vcvtq_f32_s32(sum), vdupq_n_f32(scales.multipliers[o]));
+                let product =
+                    vminq_f32(vmaxq_f32(product, vdupq_n_f32(-bound)), vdupq_n_f32(bound));
+                vcvtnq_s32_f32(product)
+            }
+            Rounding::ExactProduct => {
+                // In two halves of f64.
+                let mult = vdupq_n_f64(scales.multipliers[o] as f64);
+                let half = |half: int32x2_t| {
+                    let product = vmulq_f64(vcvtq_f64_s64(vmovl_s32(half)), mult);
+                    let product = vminq_f64(
+                        vmaxq_f64(product, vdupq_n_f64(-REQUANT_BOUND)),
+                        vdupq_n_f64(REQUANT_BOUND),
+                    );
+                    vmovn_s64(vcvtnq_s64_f64(product))
+                };
+                vcombine_s32(half(vget_low_s32(sum)), half(vget_high_s32(sum)))
+            }
+        };
+        vaddq_s32(scaled, vdupq_n_s32(scales.output_zero))
     }
 }
 
@@ -780,6 +1183,8 @@ mod tests {
             (65, 128, 1200),
             (17, 1152, 40),
             (96, 16, 513),
+            (5, 24, 40),
+            (7, 60, 33),
         ] {
             let a = bytes(1 + k as u64, k * columns);
             let w = bytes(2 + o_count as u64, o_count * k);
@@ -802,6 +1207,7 @@ mod tests {
                 .collect();
             let unsigned: Vec<u8> = a.iter().map(|&v| (v as u8) ^ 0x80).collect();
             let starts: Vec<usize> = (0..k).map(|kk| kk * columns).collect();
+            let pixel_major = transposed(&a, k, columns);
             for (kernel, rounding) in kernels
                 .iter()
                 .copied()
@@ -833,13 +1239,100 @@ mod tests {
                         data: &unsigned,
                         starts: &starts,
                     },
+                    Rows::PixelMajor {
+                        data: &pixel_major,
+                        channels: k,
+                    },
                 ] {
+                    for channel_last in [false, true] {
+                        let mut packed = vec![0u8; packed_len(k)];
+                        let mut data = vec![0i8; o_count * columns];
+                        let mut out = if channel_last {
+                            Output::channel_last(&mut data, o_count)
+                        } else {
+                            Output::channel_first(&mut data, columns)
+                        };
+                        kernel.run(packed_weights, scales, rows, columns, &mut packed, &mut out);
+                        let out = if channel_last {
+                            transposed(&data, columns, o_count)
+                        } else {
+                            data
+                        };
+                        assert_eq!(
+                            out, expected,
+                            "{kernel:?} {rounding:?} O {o_count} K {k} P {columns} {rows:?} \
+                             channel-last output {channel_last}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// `[rows][columns]` as `[columns][rows]`.
+    fn transposed(values: &[i8], rows: usize, columns: usize) -> Vec<i8> {
+        (0..columns * rows)
+            .map(|i| values[(i % rows) * columns + i / rows])
+            .collect()
+    }
+
+    /// A product's columns in two shares, each from its own first pixel ([`Rows::from_pixel`],
+    /// [`Output::share`]), give the whole product's values in either layout: how a convolution
+    /// splits over threads.
+    #[test]
+    fn a_product_split_by_pixels_gives_the_whole_products_values() {
+        let (o_count, k, columns, split) = (24, 40, 700, 256);
+        let a = bytes(3, k * columns);
+        let w = bytes(4, o_count * k);
+        let bytes = PackedWeights::pack(&w, o_count, k);
+        let weights = PackedWeights {
+            out_channels: o_count,
+            k,
+            bytes: &bytes,
+        };
+        let offsets: Vec<i32> = (0..o_count).map(|o| o as i32 * 11 - 5_000).collect();
+        let mult: Vec<f32> = (0..o_count).map(|o| 0.002 + o as f32 * 1e-4).collect();
+        let scales = Scales {
+            multipliers: &mult,
+            offsets: &offsets,
+            output_zero: -3,
+            rounding: Rounding::F32Product,
+        };
+        let pixel_major = transposed(&a, k, columns);
+        fn output(data: &mut [i8], channel_last: bool, o_count: usize) -> Output<'_> {
+            if channel_last {
+                Output::channel_last(data, o_count)
+            } else {
+                Output::channel_first(data, data.len() / o_count)
+            }
+        }
+        for kernel in QKernel::available() {
+            for rows in [
+                Rows::Signed {
+                    data: &a,
+                    stride: columns,
+                },
+                Rows::PixelMajor {
+                    data: &pixel_major,
+                    channels: k,
+                },
+            ] {
+                for channel_last in [false, true] {
                     let mut packed = vec![0u8; packed_len(k)];
-                    let mut out = vec![0i8; o_count * columns];
-                    kernel.run(packed_weights, scales, rows, columns, &mut packed, &mut out);
+                    let mut whole = vec![0i8; o_count * columns];
+                    let mut out = output(&mut whole, channel_last, o_count);
+                    kernel.run(weights, scales, rows, columns, &mut packed, &mut out);
+                    let mut shared = vec![0i8; o_count * columns];
+                    let out = output(&mut shared, channel_last, o_count);
+                    for (p, count) in [(0, split), (split, columns - split)] {
+                        // SAFETY: the two shares' pixels are disjoint.
+                        let mut share = unsafe { out.share(p) };
+                        let rows = rows.from_pixel(p);
+                        kernel.run(weights, scales, rows, count, &mut packed, &mut share);
+                    }
                     assert_eq!(
-                        out, expected,
-                        "{kernel:?} {rounding:?} O {o_count} K {k} P {columns}"
+                        shared, whole,
+                        "{kernel:?} {rows:?} channel-last {channel_last}"
                     );
                 }
             }

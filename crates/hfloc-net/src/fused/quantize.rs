@@ -5,7 +5,8 @@
 //! arithmetic with a branch) keeps the compiler from vectorising the loop: once [`super::QConv`]
 //! ran the convolutions, the 27 quantising casts of the int8 network cost a quarter of its frame
 //! (BENCHMARKS.md). [`Cast`] computes the same values, bit for bit, with the CPU's own rounding
-//! instruction, sixteen values per instruction where AVX-512 is present (eight with AVX2); and
+//! instruction, sixteen values per instruction where AVX-512 is present (eight with AVX2, four
+//! on aarch64's NEON); and
 //! [`super::Depthwise3x3`] absorbs the casts around it ([`super::fuse_depthwise_casts`]).
 
 use tract_onnx::prelude::*;
@@ -176,6 +177,45 @@ mod avx2 {
     }
 }
 
+/// The quantising cast on NEON, which every aarch64 has, four values per instruction: the same
+/// steps as [`avx512`], with the int8 narrowing done by two saturating narrows. (The portable
+/// dequantising loop is vectorised by the compiler already.)
+#[cfg(target_arch = "aarch64")]
+mod neon {
+    use std::arch::aarch64::*;
+
+    #[target_feature(enable = "neon")]
+    pub(super) fn quantize_slice(xs: &[f32], scale: f32, zero_point: i8, out: &mut [i8]) {
+        let len = xs.len().min(out.len());
+        let (scale_v, zero_v) = (vdupq_n_f32(scale), vdupq_n_f32(zero_point as f32));
+        let (lo, hi) = (vdupq_n_f32(i8::MIN as f32), vdupq_n_f32(i8::MAX as f32));
+        let four = |x: float32x4_t| {
+            // `frintn`: to nearest, ties to even.
+            let rounded = vrndnq_f32(vmulq_f32(x, scale_v));
+            // NaN to 0, then the zero point and the saturation in f32, as the AVX-512 loop; the
+            // conversion is then exact.
+            let ordered = vceqq_f32(rounded, rounded);
+            let rounded = vreinterpretq_f32_u32(vandq_u32(ordered, vreinterpretq_u32_f32(rounded)));
+            vcvtq_s32_f32(vminq_f32(vmaxq_f32(vaddq_f32(rounded, zero_v), lo), hi))
+        };
+        let whole = len / 16 * 16;
+        for i in (0..whole).step_by(16) {
+            // SAFETY: `i + 16 <= len` for both slices.
+            unsafe {
+                let x = xs.as_ptr().add(i);
+                let [a, b, c, d] = [0, 4, 8, 12].map(|j| four(vld1q_f32(x.add(j))));
+                let words = [
+                    vcombine_s16(vqmovn_s32(a), vqmovn_s32(b)),
+                    vcombine_s16(vqmovn_s32(c), vqmovn_s32(d)),
+                ];
+                let bytes = vcombine_s8(vqmovn_s16(words[0]), vqmovn_s16(words[1]));
+                vst1q_s8(out.as_mut_ptr().add(i), bytes);
+            }
+        }
+        super::quantize_slice(&xs[whole..len], scale, zero_point, &mut out[whole..len]);
+    }
+}
+
 impl Cast {
     /// Casts `input` into `out` (equal lengths), on the widest vectors the CPU has.
     pub fn run_quantize(scale: f32, zero_point: i8, input: &[f32], out: &mut [i8]) {
@@ -191,6 +231,10 @@ impl Cast {
             unsafe { avx2::quantize_slice(input, scale, zero_point, out) };
             return;
         }
+        // SAFETY: NEON is part of the aarch64 baseline.
+        #[cfg(target_arch = "aarch64")]
+        return unsafe { neon::quantize_slice(input, scale, zero_point, out) };
+        #[cfg(not(target_arch = "aarch64"))]
         quantize_slice(input, scale, zero_point, out);
     }
 
@@ -375,7 +419,7 @@ mod tests {
     fn quantize_matches_tract_bit_for_bit_on_ties_saturation_and_specials() {
         let xs = awkward_values();
         type Quantize = fn(f32, i8, &[f32], &mut [i8]);
-        #[allow(unused_mut)] // no vector implementation outside x86_64
+        #[allow(unused_mut)] // no second vector implementation outside x86_64
         let mut implementations: Vec<(&str, Quantize)> = vec![
             ("portable", |s, z, x, o| quantize_slice(x, s, z, o)),
             ("best", Cast::run_quantize),

@@ -1,5 +1,6 @@
 //! Inference alone (tract, one thread, input already filled): the HF-Net-architecture test
-//! models in fp32 and int8 at 320x240 and 640x480, the DISK teacher at 320x240 (640x480
+//! models in fp32 and int8 at 320x240 and 640x480, the shipped student (`models/`) in fp32 and
+//! int8 at 640x480, the DISK teacher at 320x240 (640x480
 //! with `HFLOC_BENCH_LARGE=1`: about 5 s a run), any global teacher
 //! (`build/models/teachers/global-*.onnx`) alone, and the two-network extraction (DISK +
 //! global: resample, both networks, NMS, sampling) when a global teacher is present.
@@ -59,6 +60,26 @@ const CASES: &[Case] = &[
     Case {
         id: "hfnet-test-int8/640x480",
         path: "build/models/test-480x640/hfnet-test-int8.onnx",
+        width: 640,
+        height: 480,
+        slow: true,
+        smoke: false,
+        large_only: false,
+    },
+    // The shipped student, the device's own networks: item 3 of issue #13 compares these two
+    // on a board (`benches/run_on_board.sh --only inference`).
+    Case {
+        id: "student-fp32/640x480",
+        path: "models/hfnet-fp32.onnx",
+        width: 640,
+        height: 480,
+        slow: true,
+        smoke: false,
+        large_only: false,
+    },
+    Case {
+        id: "student-int8/640x480",
+        path: "models/hfnet-int8.onnx",
         width: 640,
         height: 480,
         slow: true,

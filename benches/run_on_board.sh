@@ -107,7 +107,7 @@ while read -r name exe; do
     cp "$exe" "$stage/bin/$name"
   fi
 done <<<"$list"
-for dir in build/models/test build/models/test-480x640 build/models/teachers maps/fountain-P11 build/maps; do
+for dir in models build/models/test build/models/test-480x640 build/models/teachers maps/fountain-P11 build/maps; do
   if [ -d "$dir" ]; then
     mkdir -p "$stage/$(dirname "$dir")"
     # Model and map files only: no caches, no sources.

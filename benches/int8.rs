@@ -8,7 +8,9 @@
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use hfloc_core::rng::Rng;
 use hfloc_net::fused::Cast;
-use hfloc_net::fused::qkernel::{PackedWeights, QKernel, Rounding, Rows, Scales, packed_len};
+use hfloc_net::fused::qkernel::{
+    Output, PackedWeights, QKernel, Rounding, Rows, Scales, packed_len,
+};
 
 fn products(c: &mut Criterion) {
     let mut group = c.benchmark_group("int8_product");
@@ -49,6 +51,7 @@ fn products(c: &mut Criterion) {
                         data: &activations,
                         stride: p,
                     };
+                    let mut out = Output::channel_first(&mut out, p);
                     kernel.run(weights, scales, rows, p, &mut packed, &mut out);
                 });
             });

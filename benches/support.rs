@@ -9,7 +9,7 @@
 //! the binaries, models and maps from `benches/run_on_board.sh` has no checkout).
 
 use std::fmt::Display;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 use criterion::Criterion;
@@ -52,7 +52,7 @@ pub enum FixtureError {
 pub fn root() -> PathBuf {
     match std::env::var_os("HFLOC_ROOT") {
         Some(dir) => PathBuf::from(dir),
-        None => Path::new(env!("CARGO_MANIFEST_DIR")).join(".."),
+        None => hfloc_testkit::manifest_dir!().join(".."),
     }
 }
 

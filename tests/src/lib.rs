@@ -25,8 +25,10 @@ pub const MAX_KEYPOINTS: &str = "1000";
 
 /// The repository root.
 pub fn root() -> PathBuf {
-    let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
-    manifest.parent().unwrap_or(manifest).to_path_buf()
+    let manifest = hfloc_testkit::manifest_dir!();
+    manifest
+        .parent()
+        .map_or_else(|| manifest.clone(), PathBuf::from)
 }
 
 /// The bundled scene.

@@ -649,7 +649,7 @@ target = "stdout"
 
     #[test]
     fn every_board_config_in_the_repository_parses() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../firmware-config");
+        let dir = hfloc_testkit::manifest_dir!().join("../../firmware-config");
         let mut boards = Vec::new();
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();

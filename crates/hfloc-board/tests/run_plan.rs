@@ -2,7 +2,7 @@
 //! source over a real scene with the scene's own intrinsics, and a short run to a file sink.
 #![allow(clippy::unwrap_used)]
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
@@ -14,8 +14,8 @@ use hfloc_camera::{
 
 /// The Strecha fountain-P11 images (11 JPEGs, 1024x683), from `../shared/datasets`.
 fn fountain_images() -> PathBuf {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/datasets/strecha/fountain-P11/images");
+    let path =
+        hfloc_testkit::manifest_dir!().join("../../../shared/datasets/strecha/fountain-P11/images");
     assert!(
         path.is_dir(),
         "dataset missing: {} (shared/ must sit beside the repository)",
@@ -34,7 +34,7 @@ impl FrameProcessor for NoPose {
 }
 
 fn board(name: &str) -> BoardConfig {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+    let path = hfloc_testkit::manifest_dir!()
         .join("../../firmware-config")
         .join(name);
     BoardConfig::load(&path).unwrap()

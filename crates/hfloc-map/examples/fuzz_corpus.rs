@@ -13,7 +13,7 @@ fn main() -> Result<(), String> {
     let out = std::env::args()
         .nth(1)
         .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus/validate"));
+        .unwrap_or_else(|| hfloc_testkit::manifest_dir!().join("fuzz/corpus/validate"));
     std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
     let tiny = SyntheticSpec {
         n_images: 3,

@@ -16,7 +16,7 @@ const SCENES: [(&str, usize, usize, (u32, u32)); 4] = [
 ];
 
 fn datasets() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/datasets")
+    hfloc_testkit::manifest_dir!().join("../../../shared/datasets")
 }
 
 #[test]

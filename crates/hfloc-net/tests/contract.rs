@@ -7,7 +7,7 @@ use std::process::Command;
 use hfloc_net::{Model, ModelConfig, NetError};
 
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    hfloc_testkit::manifest_dir!().join("../..")
 }
 
 fn python() -> PathBuf {

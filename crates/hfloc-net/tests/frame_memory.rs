@@ -2,8 +2,6 @@
 //! arena is the process's global allocator and its peak is per process.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use std::path::Path;
-
 use hfloc_net::arena::{self, FrameArena};
 use hfloc_net::{Model, ModelConfig};
 
@@ -19,7 +17,7 @@ static ALLOCATOR: FrameArena = FrameArena::new();
 fn banded_blocks_run_band_after_band_so_a_frame_holds_under_half_the_largest_expansion() {
     let (height, width) = (480, 640);
     assert!(arena::reserve(256 << 20));
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/hfnet-fp32.onnx");
+    let path = hfloc_testkit::manifest_dir!().join("../../models/hfnet-fp32.onnx");
     let config = ModelConfig {
         height,
         width,

@@ -10,7 +10,7 @@ use std::process::Command;
 use hfloc_net::{Model, ModelConfig, Resampler, declared_input_size, load_gray};
 
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    hfloc_testkit::manifest_dir!().join("../..")
 }
 
 fn python() -> PathBuf {

@@ -8,7 +8,7 @@
 //! lies on its keypoint's ray from an identity pose, so the right place localizes exactly.
 #![allow(clippy::unwrap_used)]
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use half::f16;
@@ -31,7 +31,7 @@ const K: usize = 64;
 const POINTS_PER_IMAGE: usize = 400;
 
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    hfloc_testkit::manifest_dir!().join("../..")
 }
 
 fn extractor() -> FeatureExtractor {

@@ -4,7 +4,7 @@
 //! does, localizes 20 real frames against a map shaped for the CI test model, and counts
 //! this thread's calls to the system allocator.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use half::f16;
 use hfloc_core::camera::Camera;
@@ -21,7 +21,7 @@ use hfloc_runtime::localizer::{Localizer, LocalizerConfig};
 static ALLOCATOR: FrameArena = FrameArena::new();
 
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    hfloc_testkit::manifest_dir!().join("../..")
 }
 
 /// A deterministic map with the test model's dimensions: 12 images, 300 observations each.

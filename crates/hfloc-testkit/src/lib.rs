@@ -11,8 +11,24 @@
 //!
 //! then measures the calling thread with [`allocations_during`], or every thread of the
 //! process (a camera loop's capture and sink threads) with [`process_allocations`].
+//!
+//! [`manifest_dir!`] is where a test finds the repository's files.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+
+/// The calling package's folder, as a `PathBuf`: the value cargo sets when it runs the test, so
+/// a binary built in another checkout (a target folder shared between clones, as CI's build
+/// cache is) reads the files of the checkout under test; the build's own value where the
+/// binary runs without cargo.
+#[macro_export]
+macro_rules! manifest_dir {
+    () => {
+        ::std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(
+            || ::std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")),
+            ::std::path::PathBuf::from,
+        )
+    };
+}
 use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 

@@ -396,9 +396,7 @@ fn cumulative_curve_rises_to_the_localized_fraction() {
 }
 
 fn repo_path(relative: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../..")
-        .join(relative)
+    hfloc_testkit::manifest_dir!().join("../..").join(relative)
 }
 
 #[test]

@@ -9,7 +9,7 @@ use std::process::{Command, Output};
 
 /// The repository root.
 fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    hfloc_testkit::manifest_dir!().join("../..")
 }
 
 fn scene() -> PathBuf {

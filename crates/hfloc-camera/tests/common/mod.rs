@@ -14,8 +14,8 @@ use hfloc_camera::{
 
 /// The Strecha fountain-P11 images (11 JPEGs, 1024x683), from `../shared/datasets`.
 pub fn fountain_images() -> PathBuf {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/datasets/strecha/fountain-P11/images");
+    let path =
+        hfloc_testkit::manifest_dir!().join("../../../shared/datasets/strecha/fountain-P11/images");
     assert!(
         path.is_dir(),
         "dataset missing: {} (shared/ must sit beside the repository)",

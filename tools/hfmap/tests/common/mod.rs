@@ -162,7 +162,7 @@ impl Scene {
 
 /// The shared datasets folder (`../shared/datasets` from the repository root), if present.
 pub fn dataset(relative: &str) -> Option<std::path::PathBuf> {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/datasets");
+    let root = hfloc_testkit::manifest_dir!().join("../../../shared/datasets");
     let dir = root.join(relative);
     if dir.is_dir() {
         Some(dir)
@@ -174,7 +174,7 @@ pub fn dataset(relative: &str) -> Option<std::path::PathBuf> {
 
 /// A file under the repository's `build/` folder (generated models), if present.
 pub fn build_file(relative: &str) -> Option<std::path::PathBuf> {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+    let path = hfloc_testkit::manifest_dir!()
         .join("../../build")
         .join(relative);
     if path.is_file() {

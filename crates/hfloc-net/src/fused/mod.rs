@@ -979,3 +979,88 @@ fn rewire_row_local(
     let short = node.name.rsplit('/').next().unwrap_or(&node.name);
     Ok(patch.wire_node(format!("{tag}.{short}.{node_id}"), node.op.clone(), &inputs)?[0])
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+    use super::*;
+
+    /// A channel-last depthwise convolution with its int8 casts absorbed, computed a band of
+    /// rows at a time, gives what the casts and the convolution give one after the other on
+    /// the whole image, bit for bit, at both strides, with an int8 or an f32 output. (On x86
+    /// tract's graphs are channel-first; this is aarch64's path, checked on every machine.)
+    #[test]
+    fn channel_last_depthwise_with_casts_in_bands_matches_the_casts_then_the_convolution() {
+        let (channels, in_h, in_w) = (24, 37, 50);
+        let values = |n: usize, seed: u32| -> Vec<f32> {
+            (0..n as u32)
+                .map(|i| ((i.wrapping_mul(2654435761) ^ seed) % 1000) as f32 / 500.0 - 1.0)
+                .collect()
+        };
+        let quantized: Vec<i8> = values(in_h * in_w * channels, 7)
+            .iter()
+            .map(|v| (v * 127.0) as i8)
+            .collect();
+        let taps = values(9 * channels, 11);
+        let bias = values(channels, 13);
+        let (dequantize, quantize) = (
+            Cast::Dequantize {
+                scale: 0.021,
+                zero_point: -3,
+            },
+            Cast::Quantize {
+                scale: 1.0 / 0.047,
+                zero_point: -128,
+            },
+        );
+        let clamp = Clamp { lo: 0.0, hi: 6.0 };
+        for stride in [1, 2] {
+            let geometry = Geometry::padded(channels, in_h, in_w, stride);
+            // The reference: the whole image dequantised, convolved, quantised.
+            let mut floats = vec![0.0f32; quantized.len()];
+            let Cast::Dequantize { scale, zero_point } = dequantize else {
+                unreachable!()
+            };
+            Cast::run_dequantize(scale, zero_point, &quantized, &mut floats);
+            let mut convolved = vec![0.0f32; geometry.out_plane() * channels];
+            Kernel::best().run_channel_last(
+                &geometry,
+                0,
+                &floats,
+                &taps,
+                &bias,
+                clamp,
+                &mut convolved,
+            );
+            let Cast::Quantize { scale, zero_point } = quantize else {
+                unreachable!()
+            };
+            let mut want = vec![0i8; convolved.len()];
+            Cast::run_quantize(scale, zero_point, &convolved, &mut want);
+            let input = Tensor::from_shape(&[in_h, in_w, channels], &quantized).unwrap();
+            for output_cast in [Some(quantize), None] {
+                let op = Depthwise3x3 {
+                    geometry,
+                    clamp_bits: (clamp.lo.to_bits(), clamp.hi.to_bits()),
+                    batch_axis: false,
+                    channel_last: true,
+                    input_cast: Some(dequantize),
+                    output_cast,
+                };
+                let got = op.eval_cast_rows(&input, &taps, &bias).unwrap();
+                let got = got.try_as_plain_ram().unwrap();
+                if output_cast.is_some() {
+                    assert_eq!(got.as_slice::<i8>().unwrap(), &want[..], "stride {stride}");
+                } else {
+                    let got = got.as_slice::<f32>().unwrap();
+                    let same = got
+                        .iter()
+                        .zip(&convolved)
+                        .all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "stride {stride}, f32 output");
+                }
+            }
+        }
+    }
+}

@@ -487,15 +487,9 @@ fn requantisation(
         k,
         bytes: &bytes,
     };
-    let unsigned_zero = a_zero + 128;
     // tract's order: `(a_scale * w_scale) / c_scale`, in f32.
     let multipliers: Vec<f32> = w_scale.iter().map(|s| a_scale * s / c_scale).collect();
-    let offsets: Vec<i32> = packed
-        .sums()
-        .iter()
-        .zip(&bias)
-        .map(|(sum, b)| b.wrapping_sub(unsigned_zero.wrapping_mul(*sum)))
-        .collect();
+    let offsets = QKernel::best().offsets(&bias, packed, a_zero);
     // tract folds the scales into one constant and applies it in fixed point when all its
     // values are equal, else by an f32 multiply ([`Rounding`]).
     let rounding = if multipliers
@@ -507,7 +501,7 @@ fn requantisation(
         Rounding::F32Product
     };
     Some(Requantisation {
-        input_zero: unsigned_zero as u8,
+        input_zero: (a_zero + 128) as u8,
         output_zero: c_zero,
         rounding,
         packed: bytes,

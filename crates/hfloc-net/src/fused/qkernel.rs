@@ -8,7 +8,8 @@
 //! activations are offset to unsigned (`u = a + 128`) and packed, a block of pixels at a time,
 //! into 16-pixel groups of four K values each; the offset and the zero point fold into one
 //! per-channel constant ([`Requant::offset`]). aarch64's `sdot` multiplies signed bytes: it
-//! reads the same packing without the offset and adds it back per channel. One pass of the
+//! reads the same packing without the offset, and its constant folds the signed zero point
+//! instead ([`QKernel::offsets`]). One pass of the
 //! packed block serves every output channel, and the result is scaled, rounded and saturated
 //! before it is stored, so no i32 tensor is ever written (tract's lowering writes it and runs
 //! a dozen passes over it).
@@ -30,7 +31,8 @@ const QUAD_BYTES: usize = GROUP * 4;
 pub struct Requant {
     /// `a_scale * w_scale[o] / out_scale`.
     pub multiplier: f32,
-    /// The bias minus the unsigned input zero point times the channel's weight sum.
+    /// The bias minus the input zero point, as the kernel reads the activations (unsigned or
+    /// signed), times the channel's weight sum ([`QKernel::offsets`]).
     pub offset: i32,
 }
 
@@ -179,27 +181,21 @@ impl<'a> Output<'a> {
             || (channels - 1) * self.channel_stride + (columns - 1) * self.pixel_stride < self.len
     }
 
-    /// Channel `o`'s pixels `p..p + len`, where they are contiguous (channel-first).
+    /// `values` as channel `o`'s pixels from `p` on.
     ///
     /// # Panics
     /// Where they are not all within the values.
-    fn contiguous(&mut self, o: usize, p: usize, len: usize) -> Option<&mut [i8]> {
-        if self.pixel_stride != 1 {
-            return None;
-        }
-        let start = o * self.channel_stride + p;
-        assert!(
-            start + len <= self.len,
-            "hfloc QConv output: {start} + {len} past {}",
-            self.len
-        );
-        // SAFETY: within the values (asserted), and no other share writes these pixels.
-        Some(unsafe { std::slice::from_raw_parts_mut(self.data.add(start), len) })
-    }
-
-    /// `values` as channel `o`'s pixels from `p` on.
     fn store(&mut self, o: usize, p: usize, values: &[i8]) {
-        if let Some(dst) = self.contiguous(o, p, values.len()) {
+        if self.pixel_stride == 1 {
+            let start = o * self.channel_stride + p;
+            assert!(
+                start + values.len() <= self.len,
+                "hfloc QConv output: {start} + {} past {}",
+                values.len(),
+                self.len
+            );
+            // SAFETY: within the values (asserted), and no other share writes these pixels.
+            let dst = unsafe { std::slice::from_raw_parts_mut(self.data.add(start), values.len()) };
             dst.copy_from_slice(values);
             return;
         }
@@ -355,6 +351,23 @@ impl QKernel {
             Self::Sdot if Self::best() != Self::Sdot => Self::Portable,
             kernel => kernel,
         }
+    }
+
+    /// Each output channel's [`Requant::offset`] for this kernel: `bias - zero * sum(w)`, with
+    /// the input zero point `a_zero` as the kernel reads the activations (`a_zero + 128` where
+    /// it reads them offset to unsigned).
+    pub fn offsets(self, bias: &[i32], weights: PackedWeights<'_>, a_zero: i32) -> Vec<i32> {
+        let zero = if self.checked().packs_signed() {
+            a_zero
+        } else {
+            a_zero + 128
+        };
+        weights
+            .sums()
+            .iter()
+            .zip(bias)
+            .map(|(sum, b)| b.wrapping_sub(zero.wrapping_mul(*sum)))
+            .collect()
     }
 
     /// Whether the kernel multiplies signed activations (`sdot`) rather than the unsigned
@@ -741,20 +754,9 @@ mod vnni {
                     };
                     let rounded = _mm512_add_epi32(scaled, zero);
                     let bytes = _mm512_cvtsepi32_epi8(rounded);
-                    if let Some(dst) = out.contiguous(o, p0 + first, count) {
-                        let mask: __mmask16 = if count == GROUP {
-                            !0
-                        } else {
-                            (1u16 << count) - 1
-                        };
-                        // SAFETY: `count` bytes from `dst` lie in `out`.
-                        unsafe { _mm_mask_storeu_epi8(dst.as_mut_ptr().cast(), mask, bytes) };
-                    } else {
-                        let mut values = [0i8; GROUP];
-                        // SAFETY: `values` holds 16 bytes.
-                        unsafe { _mm_storeu_si128(values.as_mut_ptr().cast(), bytes) };
-                        out.store(o, p0 + first, &values[..count]);
-                    }
+                    // SAFETY: [i8; 16] and __m128i have the same size, every bit pattern valid.
+                    let values = unsafe { std::mem::transmute::<__m128i, [i8; GROUP]>(bytes) };
+                    out.store(o, p0 + first, &values[..count]);
                 }
             }
             g += 2;
@@ -874,18 +876,9 @@ mod avx2 {
                     _mm256_castsi256_si128(words),
                     _mm256_extracti128_si256::<1>(words),
                 );
-                match out.contiguous(o, p0 + first, count) {
-                    // SAFETY: `dst` holds 16 bytes.
-                    Some(dst) if count == GROUP => unsafe {
-                        _mm_storeu_si128(dst.as_mut_ptr().cast(), bytes)
-                    },
-                    _ => {
-                        let mut values = [0i8; GROUP];
-                        // SAFETY: `values` holds 16 bytes.
-                        unsafe { _mm_storeu_si128(values.as_mut_ptr().cast(), bytes) };
-                        out.store(o, p0 + first, &values[..count]);
-                    }
-                }
+                // SAFETY: [i8; 16] and __m128i have the same size, every bit pattern valid.
+                let values = unsafe { std::mem::transmute::<__m128i, [i8; GROUP]>(bytes) };
+                out.store(o, p0 + first, &values[..count]);
             }
         }
     }
@@ -977,9 +970,8 @@ mod sdot {
 
     /// Channels `o0..o0 + R` of one block. One weight register holds four quads of one
     /// channel, so `sdot` by element (`w.4b[j]`) multiplies four pixels' quad `j` by it; a
-    /// packed quad's 64 bytes are four such pixel registers. `sdot` multiplies signed bytes,
-    /// so each sum gains `128 x` the channel's weight sum to be the unsigned product the
-    /// offsets expect (`super::Requant::offset`).
+    /// packed quad's 64 bytes are four such pixel registers, packed signed (the offsets fold
+    /// the signed zero point, `super::QKernel::offsets`).
     ///
     /// # Safety
     /// As [`block`], and `o0 + R <= O`.
@@ -997,10 +989,8 @@ mod sdot {
     ) {
         let quads = weights.quads();
         let stride = quads * 4;
-        let channel = |r: usize| &weights.bytes[(o0 + r) * stride..][..stride];
-        let corrections: [i32; R] =
-            std::array::from_fn(|r| 128 * channel(r).iter().map(|&w| w as i32).sum::<i32>());
-        let w: [*const i8; R] = std::array::from_fn(|r| channel(r).as_ptr());
+        let w: [*const i8; R] =
+            std::array::from_fn(|r| weights.bytes[(o0 + r) * stride..][..stride].as_ptr());
         for g in 0..groups {
             let first = g * GROUP;
             if first >= n {
@@ -1040,23 +1030,15 @@ mod sdot {
             let count = GROUP.min(n - first);
             for (r, acc) in acc.iter().enumerate() {
                 let o = o0 + r;
-                let sums = acc.map(|sum| vaddq_s32(sum, vdupq_n_s32(corrections[r])));
-                let [a, b, c, d] = sums.map(|sum| requantise(sum, scales, o));
+                let [a, b, c, d] = acc.map(|sum| requantise(sum, scales, o));
                 let words = [
                     vcombine_s16(vqmovn_s32(a), vqmovn_s32(b)),
                     vcombine_s16(vqmovn_s32(c), vqmovn_s32(d)),
                 ];
                 let bytes = vcombine_s8(vqmovn_s16(words[0]), vqmovn_s16(words[1]));
-                match out.contiguous(o, p0 + first, count) {
-                    // SAFETY: `dst` holds 16 bytes.
-                    Some(dst) if count == GROUP => unsafe { vst1q_s8(dst.as_mut_ptr(), bytes) },
-                    _ => {
-                        let mut values = [0i8; GROUP];
-                        // SAFETY: `values` holds 16 bytes.
-                        unsafe { vst1q_s8(values.as_mut_ptr(), bytes) };
-                        out.store(o, p0 + first, &values[..count]);
-                    }
-                }
+                // SAFETY: [i8; 16] and int8x16_t have the same size, every bit pattern valid.
+                let values = unsafe { std::mem::transmute::<int8x16_t, [i8; GROUP]>(bytes) };
+                out.store(o, p0 + first, &values[..count]);
             }
         }
     }
@@ -1198,13 +1180,6 @@ mod tests {
                 k,
                 bytes: &bytes,
             };
-            let unsigned_zero = a_zero + 128;
-            let offsets: Vec<i32> = packed_weights
-                .sums()
-                .iter()
-                .zip(&bias)
-                .map(|(s, b)| b - unsigned_zero * s)
-                .collect();
             let unsigned: Vec<u8> = a.iter().map(|&v| (v as u8) ^ 0x80).collect();
             let starts: Vec<usize> = (0..k).map(|kk| kk * columns).collect();
             let pixel_major = transposed(&a, k, columns);
@@ -1224,6 +1199,7 @@ mod tests {
                     k,
                     columns,
                 );
+                let offsets = kernel.offsets(&bias, packed_weights, a_zero);
                 let scales = Scales {
                     multipliers: &mult,
                     offsets: &offsets,

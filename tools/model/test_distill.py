@@ -10,7 +10,7 @@ import unittest
 import numpy as np
 import torch
 
-from distill import augment, student, targets, train
+from distill import augment, disk_torch, student, targets, train
 
 
 class CellDistribution(unittest.TestCase):
@@ -156,6 +156,60 @@ class ImagenetInitialisation(unittest.TestCase):
         own = model.state_dict()
         expand = own["encoder.layers.3.block.0.0.weight"]
         torch.testing.assert_close(expand, reference["features.3.conv.0.0.weight"][: expand.shape[0], : expand.shape[1]])
+
+
+class DiskInPlainTorch(unittest.TestCase):
+    """distill/disk_torch.py, the GPU session's local teacher, against kornia's DISK."""
+
+    def kornia_disk(self):
+        from kornia.feature.disk import DISK
+
+        torch.manual_seed(0)
+        model = DISK(desc_dim=disk_torch.DESCRIPTOR_DIM).eval()
+        with torch.no_grad():  # PReLU slopes away from their 0.25 start, so the gates matter
+            for name, tensor in model.named_parameters():
+                if name.endswith(".1.weight") and tensor.ndim == 1:
+                    tensor.uniform_(-0.5, 0.5)
+        return model
+
+    def test_the_released_checkpoints_tensors_load_one_to_one_and_compute_what_kornia_computes(self):
+        from teachers.disk_teacher import DiskContract
+
+        reference = self.kornia_disk()
+        state = {f"unet.{k}": v for k, v in reference.unet.state_dict().items()}
+        model = disk_torch.load(state)
+        image = torch.rand(2, 1, 48, 64)
+        with torch.no_grad():
+            want = DiskContract(reference.unet).eval()(image)
+            got = disk_torch.contract_outputs(model, image)
+        for w, g in zip(want, got):
+            torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-4)
+
+    def test_a_checkpoint_with_a_tensor_it_does_not_use_is_refused(self):
+        state = {f"unet.{k}": v for k, v in self.kornia_disk().unet.state_dict().items()}
+        state["unet.path_up.4.conv.3.weight"] = torch.zeros(1)
+        with self.assertRaises(KeyError):
+            disk_torch.load(state)
+
+
+class TargetsOnABatch(unittest.TestCase):
+    def test_batched_targets_are_the_per_image_targets(self):
+        rng = np.random.default_rng(2)
+        scores = (1.0 / (1.0 + np.exp(-rng.normal(0.0, 60.0, (3, 16, 24)) / 16.0))).astype(np.float32)
+        batch = targets.cell_distributions(torch.from_numpy(scores)).numpy()
+        for index in range(3):
+            np.testing.assert_array_equal(batch[index], targets.cell_distribution(scores[index]))
+
+
+class TimeSchedule(unittest.TestCase):
+    def test_the_time_schedule_warms_up_by_steps_then_follows_the_cosine_of_the_time(self):
+        self.assertAlmostEqual(train.scheduled_rate(0, 0.9, 1e-3, 100), 1e-5)
+        self.assertAlmostEqual(train.scheduled_rate(150, 0.0, 1e-3, 100), 1e-3)
+        self.assertAlmostEqual(train.scheduled_rate(150, 0.5, 1e-3, 100), 1e-3 * (0.01 + 0.99 * 0.5))
+        self.assertAlmostEqual(train.scheduled_rate(150, 2.0, 1e-3, 100), 1e-5)
+        # The step schedule is the time schedule at the share of the steps after the warm-up.
+        self.assertAlmostEqual(train.learning_rate(1100, 2100, 1e-3, 100),
+                               train.scheduled_rate(1100, 0.5, 1e-3, 100))
 
 
 if __name__ == "__main__":

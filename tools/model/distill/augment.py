@@ -36,17 +36,23 @@ EXPOSURE_PERCENTILE = 0.99
 EXPOSURE_MAX_GAIN = 8.0
 
 
+# Every draw is made on the generator's device, so a CUDA generator augments a batch on the GPU
+# and a CPU generator draws exactly the numbers it always drew.
 def _uniform(count: int, low: float, high: float, generator: torch.Generator) -> torch.Tensor:
-    return low + (high - low) * torch.rand(count, generator=generator)
+    return low + (high - low) * torch.rand(count, generator=generator, device=generator.device)
+
+
+def _normal(shape: torch.Size, generator: torch.Generator) -> torch.Tensor:
+    return torch.randn(shape, generator=generator, device=generator.device)
 
 
 def _chosen(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-    return (torch.rand(images.shape[0], generator=generator) < PROBABILITY).view(-1, 1, 1, 1)
+    return (_uniform(images.shape[0], 0.0, 1.0, generator) < PROBABILITY).view(-1, 1, 1, 1)
 
 
 def gaussian_noise(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     std = _uniform(images.shape[0], 0.0, NOISE_STD_MAX, generator).view(-1, 1, 1, 1)
-    noise = torch.randn(images.shape, generator=generator) * std
+    noise = _normal(images.shape, generator) * std
     return torch.where(_chosen(images, generator), images + noise, images)
 
 
@@ -55,9 +61,11 @@ def motion_blur(images: torch.Tensor, generator: torch.Generator) -> torch.Tenso
     batch = images.shape[0]
     size = MOTION_BLUR_MAX_KERNEL
     centre = size // 2
-    ys, xs = torch.meshgrid(torch.arange(size) - centre, torch.arange(size) - centre, indexing="ij")
+    taps = torch.arange(size, device=images.device) - centre
+    ys, xs = torch.meshgrid(taps, taps, indexing="ij")
     angle = _uniform(batch, 0.0, math.pi, generator).view(-1, 1, 1)
-    length = (1 + 2 * torch.randint(1, centre + 1, (batch,), generator=generator)).view(-1, 1, 1)
+    length = (1 + 2 * torch.randint(1, centre + 1, (batch,), generator=generator,
+                                    device=generator.device)).view(-1, 1, 1)
     # Distance of each tap from the line through the centre, and its position along the line.
     across = (xs * torch.sin(angle) - ys * torch.cos(angle)).abs()
     along = (xs * torch.cos(angle) + ys * torch.sin(angle)).abs()
@@ -86,7 +94,7 @@ def _log_uniform(count: int, low: float, high: float, generator: torch.Generator
 def gaussian_blur(images: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
     """A separable Gaussian of standard deviation sigma[i] on image i (5 taps, replicated border)."""
     batch = images.shape[0]
-    taps = torch.arange(-2, 3, dtype=images.dtype)
+    taps = torch.arange(-2, 3, dtype=images.dtype, device=images.device)
     kernels = torch.exp(-0.5 * (taps.view(1, -1) / sigma.view(-1, 1)) ** 2)
     kernels = kernels / kernels.sum(dim=1, keepdim=True)
     x = F.pad(images.transpose(0, 1), (2, 2, 2, 2), mode="replicate")
@@ -114,10 +122,10 @@ def low_light(images: torch.Tensor, generator: torch.Generator,
     full_well = _log_uniform(batch, *LOW_LIGHT_FULL_WELL_E, generator).view(-1, 1, 1, 1)
     read_noise = _uniform(batch, *LOW_LIGHT_READ_NOISE_E, generator).view(-1, 1, 1, 1)
     signal = linear.clamp(min=0.0) * exposure * full_well
-    noise = torch.randn(images.shape, generator=generator) * torch.sqrt(signal + read_noise**2)
+    noise = _normal(images.shape, generator) * torch.sqrt(signal + read_noise**2)
     recorded = ((signal + noise) / full_well).clamp(0.0, 1.0)
     frame = torch.round(255.0 * recorded.pow(1.0 / LOW_LIGHT_GAMMA)) / 255.0
-    chosen = torch.rand(batch, generator=generator) < share
+    chosen = _uniform(batch, 0.0, 1.0, generator) < share
     return torch.where(chosen.view(-1, 1, 1, 1), normalize_exposure(frame), images)
 
 
@@ -129,6 +137,6 @@ def photometric(images: torch.Tensor, generator: torch.Generator,
     """images [B, 1, H, W] in [0, 1] -> augmented copy, clamped to [0, 1] after every operation."""
     if low_light_share > 0:
         images = low_light(images, generator, low_light_share)
-    for index in torch.randperm(len(OPERATIONS), generator=generator).tolist():
+    for index in torch.randperm(len(OPERATIONS), generator=generator, device=generator.device).tolist():
         images = OPERATIONS[index](images, generator).clamp_(0.0, 1.0)
     return images

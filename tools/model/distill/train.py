@@ -45,7 +45,7 @@ class TrainError(RuntimeError):
 class Targets:
     """Every cached target of one split, in memory (about 0.55 MB per image)."""
 
-    def __init__(self, root: pathlib.Path, split: str) -> None:
+    def __init__(self, root: pathlib.Path, split: str, device: torch.device = torch.device("cpu")) -> None:
         index_path = root / "index.json"
         if not index_path.is_file():
             raise TrainError(f"{index_path} is missing: run python -m distill.targets first")
@@ -65,10 +65,11 @@ class Targets:
             except (OSError, KeyError, ValueError) as error:
                 raise TrainError(f"target {path} ({entry['image']}) is unreadable: {error}") from error
         self.names = [e["image"] for e in entries]
-        self.images = torch.from_numpy(np.stack(images))
-        self.keypoints = torch.from_numpy(np.stack(keypoints))
-        self.local = torch.from_numpy(np.stack(local))
-        self.global_ = torch.from_numpy(np.stack(global_))
+        self.device = device
+        self.images = torch.from_numpy(np.stack(images)).to(device)
+        self.keypoints = torch.from_numpy(np.stack(keypoints)).to(device)
+        self.local = torch.from_numpy(np.stack(local)).to(device)
+        self.global_ = torch.from_numpy(np.stack(global_)).to(device)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -103,13 +104,15 @@ def kendall_total(losses: Dict[str, torch.Tensor], weights: torch.Tensor) -> tor
 
 
 @torch.no_grad()
-def validate(model, data: Targets, batch_size: int) -> Dict[str, float]:
+def validate(model, data: Targets, batch_size: int, bf16: bool = False) -> Dict[str, float]:
     model.eval()
     sums = {name: 0.0 for name in LOSS_NAMES}
     for start in range(0, len(data), batch_size):
-        indices = torch.arange(start, min(start + batch_size, len(data)))
+        indices = torch.arange(start, min(start + batch_size, len(data)), device=data.device)
         batch = data.batch(indices)
-        losses = task_losses(model(batch["image"]), batch)
+        with autocast(data.device, bf16):
+            outputs = model(batch["image"])
+        losses = task_losses([o.float() for o in outputs], batch)
         for name in LOSS_NAMES:
             sums[name] += losses[name].item() * len(indices)
     model.train()
@@ -117,11 +120,25 @@ def validate(model, data: Targets, batch_size: int) -> Dict[str, float]:
 
 
 def learning_rate(step: int, total: int, peak: float, warmup: int) -> float:
-    """Linear warm-up, then cosine decay to 1 % of the peak."""
+    """Linear warm-up, then cosine decay to 1 % of the peak over the steps after it."""
+    return scheduled_rate(step, (step - warmup) / max(1, total - warmup), peak, warmup)
+
+
+def scheduled_rate(step: int, progress: float, peak: float, warmup: int) -> float:
+    """Linear warm-up over `warmup` steps, then the cosine at `progress` (0..1) of the decay."""
     if step < warmup:
         return peak * (step + 1) / warmup
-    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    progress = min(1.0, max(0.0, progress))
     return peak * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+
+def autocast(device: torch.device, bf16: bool):
+    """bfloat16 autocast on a GPU when asked (the losses stay float32), else nothing."""
+    import contextlib
+
+    if bf16 and device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 def save_atomic(obj, path: pathlib.Path) -> None:
@@ -207,6 +224,10 @@ def main(argv: List[str] | None = None) -> int:
     parser.add_argument("--targets", type=pathlib.Path, default=CACHE_ROOT / "targets-240x320")
     parser.add_argument("--run", type=pathlib.Path, default=CACHE_ROOT / "run")
     parser.add_argument("--steps", type=int, default=4000)
+    parser.add_argument("--minutes", type=float, default=0.0,
+                        help="train for this much training time in all, resumes included, the "
+                             "learning rate's cosine following the time instead of --steps (a "
+                             "GPU session whose step rate is not known beforehand)")
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--warmup", type=int, default=100)
@@ -216,32 +237,51 @@ def main(argv: List[str] | None = None) -> int:
     parser.add_argument("--validate-every", type=int, default=250)
     parser.add_argument("--max-minutes", type=float, default=0.0, help="stop (resumably) after this long")
     parser.add_argument("--no-imagenet", action="store_true", help="random encoder initialisation")
+    parser.add_argument("--init", type=pathlib.Path, default=None,
+                        help="start from these weights (a distill.bundle's init.pt) instead of the "
+                             "ImageNet checkpoint's wheel")
     parser.add_argument("--student", choices=sorted(STUDENTS), default="shipped",
                         help="network configuration (distill/student.py)")
     parser.add_argument("--low-light-share", type=float, default=LOW_LIGHT_PROBABILITY,
                         help="share of images the low-light sensor darkens (0: none, as the shipped "
                              "student was trained)")
+    parser.add_argument("--device", default="cpu", help="torch device: cpu, or cuda on a GPU")
+    parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast on a GPU")
     args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise TrainError(f"--device {args.device}: this torch sees no GPU")
     torch.set_num_threads(args.threads)
     keep_freed_memory()
     # The checkpoint's leading channels, sliced into the thinner student, feed denormal floats
     # through the first steps; flushing them to zero made a step 1.4x faster on x86.
     torch.set_flush_denormal(True)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True
     started = time.time()
 
-    train = Targets(args.targets, "train")
-    val = Targets(args.targets, "validation")
-    print(f"{len(train)} training and {len(val)} validation images from {args.targets}", flush=True)
+    train = Targets(args.targets, "train", device)
+    val = Targets(args.targets, "validation", device)
+    print(f"{len(train)} training and {len(val)} validation images from {args.targets} on {device}",
+          flush=True)
 
     args.run.mkdir(parents=True, exist_ok=True)
     checkpoint_path = args.run / "checkpoint.pt"
     config = STUDENTS[args.student]
-    model = build_student(config, imagenet=not args.no_imagenet)
-    weights = torch.zeros(3, requires_grad=True)
+    model = build_student(config, imagenet=not args.no_imagenet and args.init is None)
+    if args.init is not None:
+        try:
+            model.load_state_dict(torch.load(args.init, map_location="cpu"))
+        except (OSError, RuntimeError) as error:
+            raise TrainError(f"--init {args.init} does not hold {args.student}'s weights: {error}") from error
+    memory_format = torch.channels_last if device.type == "cuda" else torch.contiguous_format
+    model = model.to(device, memory_format=memory_format)
+    weights = torch.zeros(3, device=device, requires_grad=True)
     optimizer = torch.optim.Adam([*model.parameters(), weights], lr=args.lr)
-    generator = torch.Generator().manual_seed(args.seed)
+    generator = torch.Generator(device=device).manual_seed(args.seed)
     rows: List[Dict[str, float]] = []
     step = 0
+    trained_seconds = 0.0
     if checkpoint_path.is_file():
         state = torch.load(checkpoint_path, map_location="cpu")
         if state["config"] != dataclasses.asdict(config):
@@ -250,55 +290,79 @@ def main(argv: List[str] | None = None) -> int:
         with torch.no_grad():
             weights.copy_(state["weights"])
         optimizer.load_state_dict(state["optimizer"])
-        generator.set_state(state["generator"])
         rows = state["rows"]
         step = state["step"]
+        trained_seconds = state.get("trained_seconds", 0.0)
+        if state.get("generator_device", "cpu") == device.type:
+            generator.set_state(state["generator"])
+        else:  # another kind of machine: its generator's state does not transfer
+            generator.manual_seed(args.seed + step)
+            print(f"resumed on {device.type} after {state.get('generator_device', 'cpu')}: "
+                  f"augmentation reseeded with {args.seed + step}", flush=True)
         print(f"resumed from {checkpoint_path} at step {step}", flush=True)
     model.train()
 
     def checkpoint() -> None:
         save_atomic({"model": model.state_dict(), "weights": weights.detach().clone(),
                      "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
-                     "rows": rows, "step": step, "config": dataclasses.asdict(config),
+                     "generator_device": device.type, "rows": rows, "step": step,
+                     "trained_seconds": trained_seconds, "config": dataclasses.asdict(config),
                      "args": {k: str(v) for k, v in vars(args).items()}}, checkpoint_path)
         write_log(rows, args.run)
 
-    window = time.time()
-    while step < args.steps:
+    def finished() -> bool:
+        if args.minutes:
+            return trained_seconds >= 60.0 * args.minutes
+        return step >= args.steps
+
+    while not finished():
         if args.max_minutes and time.time() - started > 60.0 * args.max_minutes:
             print(f"time limit reached at step {step}; rerun to resume", flush=True)
             checkpoint()
             return 0
+        window = time.time()
+        if args.minutes:
+            rate = scheduled_rate(step, trained_seconds / (60.0 * args.minutes), args.lr, args.warmup)
+        else:
+            rate = learning_rate(step, args.steps, args.lr, args.warmup)
         for group in optimizer.param_groups:
-            group["lr"] = learning_rate(step, args.steps, args.lr, args.warmup)
-        indices = torch.randint(len(train), (args.batch_size,), generator=generator)
+            group["lr"] = rate
+        indices = torch.randint(len(train), (args.batch_size,), generator=generator, device=device)
         batch = train.batch(indices)
         batch["image"] = photometric(batch["image"], generator, args.low_light_share)
-        losses = task_losses(model(batch["image"]), batch)
+        with autocast(device, args.bf16):
+            outputs = model(batch["image"].contiguous(memory_format=memory_format))
+        losses = task_losses([o.float() for o in outputs], batch)
         total = kendall_total(losses, weights)
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
+        # One transfer from the device per step (each .item() would wait for the GPU on its own).
+        values = torch.stack([total.detach(), *(losses[n].detach() for n in LOSS_NAMES),
+                              *weights.detach()]).tolist()
         step += 1
-        row = {"step": step, "lr": optimizer.param_groups[0]["lr"], "total": total.item(),
-               "seconds": time.time() - window}
-        window = time.time()
+        seconds = time.time() - window
+        trained_seconds += seconds
+        row = {"step": step, "lr": rate, "total": values[0], "seconds": seconds}
         for index, name in enumerate(LOSS_NAMES):
-            row[f"train_{name}"] = losses[name].item()
-            row[f"w_{name}"] = weights[index].item()
-        if step % args.validate_every == 0 or step == args.steps:
-            row.update({f"val_{k}": v for k, v in validate(model, val, args.batch_size).items()})
+            row[f"train_{name}"] = values[1 + index]
+            row[f"w_{name}"] = values[4 + index]
+        last = finished()
+        if step % args.validate_every == 0 or last:
+            row.update({f"val_{k}": v for k, v in validate(model, val, args.batch_size, args.bf16).items()})
             print(f"step {step}: validation " + ", ".join(
                 f"{k} {row[f'val_{k}']:.4f}" for k in LOSS_NAMES), flush=True)
         rows.append(row)
         if step % 20 == 0:
             recent = rows[-20:]
-            print(f"step {step}/{args.steps} {np.median([r['seconds'] for r in recent]):.2f} s/step "
+            goal = f"{trained_seconds / 60:.1f}/{args.minutes:g} min" if args.minutes else f"{step}/{args.steps}"
+            print(f"step {step} ({goal}) {np.median([r['seconds'] for r in recent]):.3f} s/step "
                   + " ".join(f"{k} {np.mean([r[f'train_{k}'] for r in recent]):.4f}" for k in LOSS_NAMES)
-                  + " w " + " ".join(f"{weights[i].item():+.2f}" for i in range(3)), flush=True)
-        if step % args.checkpoint_every == 0 or step == args.steps:
+                  + " w " + " ".join(f"{v:+.2f}" for v in values[4:]), flush=True)
+        if step % args.checkpoint_every == 0 and not last:
             checkpoint()
-    print(f"trained {step} steps; checkpoint {checkpoint_path}", flush=True)
+    checkpoint()  # also when a resumed run had nothing left to do: the run folder is complete
+    print(f"trained {step} steps ({trained_seconds / 60:.1f} min); checkpoint {checkpoint_path}", flush=True)
     return 0
 
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from distill import bundle, disk_torch, student
+from distill import bundle, disk_torch, student, train
 
 HERE = pathlib.Path(__file__).resolve().parent
 SCRIPT = HERE / "distill" / "gpu_run.sh"
@@ -69,7 +69,7 @@ class GpuRunRehearsal(unittest.TestCase):
             parts = sorted((scratch / "out1").glob("checkpoint.pt.part-*"))
             self.assertTrue(parts)
             self.assertTrue(all(p.stat().st_size <= 16 * 2**20 for p in parts))
-            for name in ("gpu_run.log", "training-log.csv", "losses.png"):
+            for name in ("gpu_run.log", "training-log.csv", "losses.png", "best.pt"):
                 self.assertTrue((scratch / "out1" / name).is_file(), name)
             joined = scratch / "joined.pt"
             joined.write_bytes(b"".join(p.read_bytes() for p in parts))
@@ -86,6 +86,9 @@ class GpuRunRehearsal(unittest.TestCase):
             second = torch.load(joined, map_location="cpu")
             self.assertGreater(second["step"], first["step"])
             self.assertGreaterEqual(second["trained_seconds"], first["trained_seconds"] + 0.02 * 60)
+            best = torch.load(scratch / "out2" / "best.pt", map_location="cpu")
+            self.assertLessEqual(best["step"], second["step"])
+            self.assertEqual(best["score"], min(train.validation_score(r) for r in second["rows"] if "val_global" in r))
 
     def test_a_bundle_whose_image_is_missing_is_refused_by_name(self):
         with tempfile.TemporaryDirectory() as scratch:

@@ -5,9 +5,10 @@
 #
 # FILES_AT is the folder the `run` tool copied $OUT into. The checkpoint goes to RUN_DIR
 # (build/cache/distill/run-gpu), where `python -m distill.train --run RUN_DIR` resumes it and
-# where the next session's RESUME takes its parts from; the fp32 and int8 files go to MODEL_DIR
-# (build/models/student-gpu), exported and checked against PyTorch by distill.export here, with
-# this machine's torch (the ONNX the device's newer torch would write is not the one the
+# where the next session's RESUME takes its parts from (RUN_DIR/parts); the fp32 and int8 files
+# of the last step go to MODEL_DIR (build/models/student-gpu) and those of the best validation
+# step (best.pt) to MODEL_DIR-best, exported and checked against PyTorch by distill.export here,
+# with this machine's torch (the ONNX the device's newer torch would write is not the one the
 # model contract was tested with).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -24,11 +25,15 @@ if [[ ! -e "${parts[0]}" ]]; then
 fi
 cat "${parts[@]}" >"$run_dir/checkpoint.pt.tmp"
 mv "$run_dir/checkpoint.pt.tmp" "$run_dir/checkpoint.pt"
-for name in training-log.csv losses.png gpu_run.log; do
+for name in training-log.csv losses.png gpu_run.log best.pt; do
     if [[ -f "$files_at/$name" ]]; then cp "$files_at/$name" "$run_dir/$name"; fi
 done
 mkdir -p "$run_dir/parts"
 cp "${parts[@]}" "$run_dir/parts/"
+if [[ -f "$run_dir/best.pt" ]]; then cp "$run_dir/best.pt" "$run_dir/parts/"; fi
 cd "$repo/tools/model"
 "$python" -W ignore -m distill.export --checkpoint "$run_dir/checkpoint.pt" --out "$model_dir"
-echo "gpu_collect: checkpoint $run_dir/checkpoint.pt (parts for RESUME in $run_dir/parts), models in $model_dir"
+if [[ -f "$run_dir/best.pt" ]]; then
+    "$python" -W ignore -m distill.export --checkpoint "$run_dir/best.pt" --out "$model_dir-best"
+fi
+echo "gpu_collect: checkpoint $run_dir/checkpoint.pt (parts for RESUME in $run_dir/parts), models in $model_dir and $model_dir-best"

@@ -9,10 +9,11 @@
 #
 # Knobs (environment): BUNDLE (build/gpu-bundle), DEVICE (cuda), MINUTES of training time (6:
 # a 10-minute command less the targets, the start-up and a margin; training stops cleanly at
-# MINUTES + 2 of wall time whatever the steps cost), BATCH (64), LR (1e-3), LIMIT (0: every
+# MINUTES + 1.5 of wall time whatever the steps cost), BATCH (64), LR (1e-3), LIMIT (0: every
 # image), RESUME (a folder holding an earlier session's checkpoint parts).
 # The device's $OUT takes at most 8 files of 16 MiB: the checkpoint (the optimizer's moments
-# included, so a later session resumes it) comes back in 15 MiB parts.
+# included, so a later session resumes it) comes back in 15 MiB parts, beside best.pt, the
+# weights of the best validation step (distill.train's score).
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../../.." && pwd)"
@@ -28,6 +29,7 @@ student=$("$python" -c "import json, sys; print(json.load(open(sys.argv[1]))['st
 mkdir -p "$out" "$work/run"
 if [[ -n "${RESUME:-}" ]]; then
     cat "$RESUME"/checkpoint.pt.part-* >"$work/run/checkpoint.pt"
+    if [[ -f "$RESUME/best.pt" ]]; then cp "$RESUME/best.pt" "$work/run/best.pt"; fi
 fi
 {
     echo "device: $device; student: $student; $(date -u +%FT%TZ)"
@@ -41,11 +43,12 @@ fi
     if [[ "$device" == cuda* ]]; then bf16=(--bf16); fi
     "$python" -W ignore -m distill.train --device "$device" "${bf16[@]}" --student "$student" \
         --targets "$work/targets" --run "$work/run" --init "$bundle/init.pt" \
-        --minutes "$minutes" --max-minutes "$(awk -v m="$minutes" 'BEGIN { print m + 2 }')" \
+        --minutes "$minutes" --max-minutes "$(awk -v m="$minutes" 'BEGIN { print m + 1.5 }')" \
         --batch-size "${BATCH:-64}" --lr "${LR:-1e-3}" --checkpoint-every 2000 --validate-every 500
     echo "total: $(( $(date +%s) - start )) s"
 } 2>&1 | tee "$out/gpu_run.log"
 split -b 15M -d "$work/run/checkpoint.pt" "$out/checkpoint.pt.part-"
+cp "$work/run/best.pt" "$out/best.pt"  # distill.train writes it at its first validation
 cp "$work/run/log.csv" "$out/training-log.csv"
 cp "$work/run/losses.png" "$out/losses.png"
 ls -l "$out"

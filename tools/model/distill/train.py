@@ -36,6 +36,10 @@ from distill.student import STUDENTS, build_student  # noqa: E402
 from distill.targets import CACHE_ROOT  # noqa: E402
 
 LOSS_NAMES = ("global", "local", "keypoints")
+#: The shipped student's validation losses at its last step (MODEL.md, "Training"): the scale each
+#: head's validation loss is measured on when the run keeps its best weights, so no head's units
+#: outweigh another's and 3.0 means "as good as the shipped student".
+SHIPPED_VALIDATION = {"global": 1.495, "local": 0.373, "keypoints": 1.385}
 
 
 class TrainError(RuntimeError):
@@ -139,6 +143,11 @@ def autocast(device: torch.device, bf16: bool):
     if bf16 and device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+def validation_score(row: Dict[str, float]) -> float:
+    """Sum over the heads of the validation loss relative to the shipped student's."""
+    return sum(row[f"val_{name}"] / SHIPPED_VALIDATION[name] for name in LOSS_NAMES)
 
 
 def save_atomic(obj, path: pathlib.Path) -> None:
@@ -350,8 +359,16 @@ def main(argv: List[str] | None = None) -> int:
         last = finished()
         if step % args.validate_every == 0 or last:
             row.update({f"val_{k}": v for k, v in validate(model, val, args.batch_size, args.bf16).items()})
+            score = validation_score(row)
             print(f"step {step}: validation " + ", ".join(
-                f"{k} {row[f'val_{k}']:.4f}" for k in LOSS_NAMES), flush=True)
+                f"{k} {row[f'val_{k}']:.4f}" for k in LOSS_NAMES) + f" (score {score:.3f})", flush=True)
+            earlier = [validation_score(r) for r in rows if "val_global" in r]
+            if not earlier or score < min(earlier):
+                # Many epochs on a GPU can overfit (the global head did after 8 on the CPU): the
+                # weights of the best validation step are kept beside the last ones.
+                save_atomic({"model": model.state_dict(), "step": step, "config": dataclasses.asdict(config),
+                             "validation": {k: row[f"val_{k}"] for k in LOSS_NAMES}, "score": score},
+                            args.run / "best.pt")
         rows.append(row)
         if step % 20 == 0:
             recent = rows[-20:]

@@ -164,8 +164,13 @@ class TorchDisk:
         self.device = torch.device(device)
         # TF32 convolutions (cuDNN's default) move DISK's logits, which reach +-500, by tenths:
         # enough to reorder a cell's pixels. The targets are float32 arithmetic, as on the CPU.
-        torch.backends.cudnn.allow_tf32 = False
-        torch.backends.cuda.matmul.allow_tf32 = False
+        conv = getattr(torch.backends.cudnn, "conv", None)
+        if conv is not None and hasattr(conv, "fp32_precision"):  # torch >= 2.9's settings
+            conv.fp32_precision = "ieee"
+            torch.backends.cuda.matmul.fp32_precision = "ieee"
+        else:
+            torch.backends.cudnn.allow_tf32 = False
+            torch.backends.cuda.matmul.allow_tf32 = False
         self.reference = model if self.device.type != "cpu" else None
         self.model = copy.deepcopy(model).to(self.device) if self.reference is not None else model
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import io
 import json
 import os
@@ -114,14 +113,6 @@ class Bundle:
         return torch.load(self.root / "init.pt", map_location="cpu")
 
 
-def sha256(path: pathlib.Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def webp(image: np.ndarray, quality: int) -> bytes:
     buffer = io.BytesIO()
     Image.fromarray(image).save(buffer, format="WEBP", quality=quality, method=6)
@@ -154,7 +145,7 @@ def write_atomic(path: pathlib.Path, data: bytes) -> None:
 
 def build(out: pathlib.Path, student: str, height: int, width: int, quality: int, limit: int,
           threads: int) -> dict:
-    from teachers.common import package_file
+    from teachers.common import package_file, sha256
 
     images = pool_images()
     if limit:  # evenly spaced, so a small bundle holds both splits

@@ -10,7 +10,6 @@ Usage: python -m distill.export [--checkpoint build/cache/distill/run/checkpoint
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import pathlib
@@ -25,6 +24,7 @@ import hfnet  # noqa: E402
 import quantize  # noqa: E402
 from hfnet import HfNetConfig  # noqa: E402
 from distill.targets import CACHE_ROOT, crop_resize, is_validation, pool_images  # noqa: E402
+from teachers.common import sha256  # noqa: E402
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[3]
 #: Max |ONNX - PyTorch| on a real image before the export is refused.
@@ -33,10 +33,6 @@ TOLERANCE = {"keypoint_scores": 1e-3, "local_descriptors": 1e-4, "global_descrip
 
 class ExportError(RuntimeError):
     """The export cannot go on; the message names the file or check at fault."""
-
-
-def sha256(path: pathlib.Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def calibration_images(count: int, height: int, width: int) -> list[np.ndarray]:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import pathlib
 import sys
@@ -20,7 +19,7 @@ import numpy as np
 import torch
 
 from . import disk_teacher, evaluate, global_teacher, onnx_tools
-from .common import OUTPUT_DIR, TeacherError, load_gray, trainpool_images
+from .common import OUTPUT_DIR, TeacherError, load_gray, sha256, trainpool_images
 
 OPSET = 13
 DISK_SIZES = ((480, 640), (240, 320))
@@ -36,14 +35,6 @@ GLOBAL_TOLERANCE = 1e-4
 
 def log(message: str) -> None:
     print(message, flush=True)
-
-
-def sha256(path: pathlib.Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def verify_image(height: int, width: int) -> np.ndarray:

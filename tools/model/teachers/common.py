@@ -7,6 +7,7 @@ model's fixed H x W (no letter-boxing), so intrinsics are scaled per axis to mat
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import importlib.util
 import pathlib
 
@@ -31,6 +32,15 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 class TeacherError(RuntimeError):
     """A build or evaluation step cannot go on; the message names the input at fault."""
+
+
+def sha256(path: pathlib.Path) -> str:
+    """Hex SHA-256 of a file, read in 1 MiB blocks (models and weights run to tens of MB)."""
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def package_file(package: str, relative: str) -> pathlib.Path:

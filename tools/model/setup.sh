@@ -61,8 +61,8 @@ if ! "$venv/bin/python" -c "$pins_met" "$here/requirements.txt" >/dev/null 2>&1;
         -r "$here/requirements.txt" >"$log" 2>&1 \
         || die "pip install -r tools/model/requirements.txt into $venv failed"
 fi
-# Packages whose declared torch requirement would pull the PyPI (CUDA) torch wheel: installed
-# without their dependencies, which Debian's torch and the pins above already meet.
+# Packages whose declared requirements would pull the PyPI (CUDA) torch wheel or numpy 2:
+# installed without their dependencies, which Debian's packages and the pins above meet.
 if ! "$venv/bin/python" -c "$pins_met" "$here/requirements-nodeps.txt" >/dev/null 2>&1; then
     "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --no-input --no-deps \
         -r "$here/requirements-nodeps.txt" >"$log" 2>&1 \
@@ -71,7 +71,7 @@ fi
 
 check='
 import sys
-import numpy, torch, onnx, onnxruntime, kornia
+import numpy, torch, onnx, onnxruntime, kornia, matplotlib
 if "site-packages" in torch.__file__ and "/usr/lib/python3/dist-packages" not in torch.__file__:
     sys.exit(f"torch is not Debian'"'"'s: {torch.__file__} (the PyPI wheel must not be installed)")
 if int(numpy.__version__.split(".")[0]) >= 2:

@@ -13,15 +13,9 @@ set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../../.." && pwd)"
 python="${HFLOC_VENV:-$repo/.venv}/bin/python"
-wheels="$repo/build/cache/distill/pip"
 
 bash "$repo/tools/model/setup.sh"
 bash "$repo/tools/model/teachers/build_teachers.sh"
-if ! "$python" -c "import matplotlib" 2>/dev/null; then
-    mkdir -p "$wheels"
-    "$python" -m pip download --quiet --no-deps --dest "$wheels" -r "$here/requirements.txt"
-    "$python" -m pip install --quiet --no-deps --no-index --find-links "$wheels" -r "$here/requirements.txt"
-fi
 
 cd "$repo/tools/model"
 "$python" -W ignore -m distill.targets

@@ -177,11 +177,10 @@ class DiskInPlainTorch(unittest.TestCase):
 
         reference = self.kornia_disk()
         state = {f"unet.{k}": v for k, v in reference.unet.state_dict().items()}
-        model = disk_torch.load(state)
         image = torch.rand(2, 1, 48, 64)
         with torch.no_grad():
             want = DiskContract(reference.unet).eval()(image)
-            got = disk_torch.contract_outputs(model, image)
+            got = disk_torch.teacher(state)(image)
         for w, g in zip(want, got):
             torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-4)
 

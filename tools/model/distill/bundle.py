@@ -43,7 +43,6 @@ from distill.targets import (REPO_ROOT, TEACHER_DIR, TRAINPOOL_DIR, TargetError,
 
 BUNDLE_DIR = REPO_ROOT / "build" / "gpu-bundle"
 FORMAT = 1
-DISK_WHEEL_FILE = "pretrained_weights/disk-depth-save.pth"
 #: What may travel beside the tracked files (the device's 64 MiB, less today's ~23 MB of
 #: tracked files and a margin for their growth).
 SIZE_LIMIT_BYTES = 38 * 1024 * 1024
@@ -106,8 +105,9 @@ class Bundle:
                               f"{(self.height, self.width)}")
         return gray
 
-    def disk(self) -> disk_torch.DiskUnet:
-        return disk_torch.load(torch.load(self.root / "disk.pt", map_location="cpu")["extractor"])
+    def disk(self) -> torch.nn.Module:
+        """DISK as the ONNX teacher computes it (``disk_torch.teacher``)."""
+        return disk_torch.teacher(torch.load(self.root / "disk.pt", map_location="cpu")["extractor"])
 
 
 def webp(image: np.ndarray, quality: int) -> bytes:
@@ -125,7 +125,7 @@ def check_disk(bundle: Bundle, onnx_path: pathlib.Path, threads: int) -> float:
         image = (bundle.image(entry).astype(np.float32) / 255.0)[None, None]
         expected = teacher.run(["keypoint_scores", "local_descriptors"], {"image": image})
         with torch.no_grad():
-            got = disk_torch.contract_outputs(model, torch.from_numpy(image))
+            got = model(torch.from_numpy(image))
         for want, have in zip(expected, got):
             worst = max(worst, float(np.abs(want - have.numpy()).max()))
     if worst > CHECK_TOLERANCE:
@@ -143,6 +143,7 @@ def write_atomic(path: pathlib.Path, data: bytes) -> None:
 def build(out: pathlib.Path, student: str, height: int, width: int, quality: int, limit: int,
           threads: int) -> dict:
     from teachers.common import package_file, sha256
+    from teachers.disk_teacher import DISK_WHEEL_FILE
 
     images = pool_images()
     if limit:  # evenly spaced, so a small bundle holds both splits

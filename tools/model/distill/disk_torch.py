@@ -11,18 +11,22 @@ skip concatenated after it), each convolution after InstanceNorm and PReLU excep
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# The ONNX teacher's wrapper and constants: the contract's outputs come from one place.
+from teachers.disk_teacher import DESCRIPTOR_DIM, DiskContract  # noqa: E402
+
 #: Channels after each down stage and each up stage of DISK's released U-Net; the last up stage
-#: gives 128 descriptor channels and one heatmap logit.
+#: gives the descriptor channels and one heatmap logit.
 DOWN = (16, 32, 64, 64, 64)
-UP = (64, 64, 64, 129)
-DESCRIPTOR_DIM = 128
+UP = (64, 64, 64, DESCRIPTOR_DIM + 1)
 KERNEL = 5
-#: teachers/disk_teacher.py's SCORE_TEMPERATURE: the contract's scores are sigmoid(logit / 16).
-SCORE_TEMPERATURE = 16.0
 INSTANCE_NORM_EPS = 1e-5
 
 
@@ -76,7 +80,7 @@ def checkpoint_key(own: str) -> str:
 
 
 def load(extractor_state: dict[str, torch.Tensor]) -> DiskUnet:
-    """The network with DISK's released weights, every tensor of the checkpoint used once."""
+    """The U-Net with DISK's released weights, every tensor of the checkpoint used once."""
     model = DiskUnet()
     own = model.state_dict()
     mapped = {name: extractor_state[checkpoint_key(name)] for name in own}
@@ -87,10 +91,7 @@ def load(extractor_state: dict[str, torch.Tensor]) -> DiskUnet:
     return model.eval()
 
 
-def contract_outputs(model: DiskUnet, gray: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """gray [B, 1, H, W] in [0, 1] -> (scores [B, 1, H, W], unit descriptors [B, 128, H, W]),
-    the ONNX teacher's two outputs."""
-    output = model(gray.expand(-1, 3, -1, -1))
-    descriptors = F.normalize(output[:, :DESCRIPTOR_DIM], dim=1, eps=1e-12)
-    scores = torch.sigmoid(output[:, DESCRIPTOR_DIM:] / SCORE_TEMPERATURE)
-    return scores, descriptors
+def teacher(extractor_state: dict[str, torch.Tensor]) -> DiskContract:
+    """The ONNX teacher's function in PyTorch: gray [B, 1, H, W] in [0, 1] -> (scores
+    [B, 1, H, W], unit descriptors [B, 128, H, W]), from the released checkpoint."""
+    return DiskContract(load(extractor_state)).eval()

@@ -15,6 +15,7 @@ checkpoint rewrites log.csv (train and validation losses, the three weights) and
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import json
@@ -138,8 +139,6 @@ def scheduled_rate(step: int, progress: float, peak: float, warmup: int) -> floa
 
 def autocast(device: torch.device, bf16: bool):
     """bfloat16 autocast on a GPU when asked (the losses stay float32), else nothing."""
-    import contextlib
-
     if bf16 and device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.bfloat16)
     return contextlib.nullcontext()

@@ -3,7 +3,8 @@
 A device session is lent rarely and for 15 minutes; this test keeps its script working between
 them: a bundle in distill.bundle's format (random DISK weights, random global descriptors, a few
 noise crops), the script with DEVICE=cpu for a few seconds of training, then the parts it leaves
-in $OUT rejoined and resumed by the same script, as a later session would. About 40 s.
+in $OUT rejoined and resumed by the same script, as a later session would, and distill/gpu_collect.sh
+exporting the result into the caller's relative folders. About 30 s.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from distill import bundle, disk_torch, student, train
 
 HERE = pathlib.Path(__file__).resolve().parent
 SCRIPT = HERE / "distill" / "gpu_run.sh"
+COLLECT = HERE / "distill" / "gpu_collect.sh"
 HEIGHT, WIDTH = 64, 96
 
 
@@ -89,6 +91,16 @@ class GpuRunRehearsal(unittest.TestCase):
             best = torch.load(scratch / "out2" / "best.pt", map_location="cpu")
             self.assertLessEqual(best["step"], second["step"])
             self.assertEqual(best["score"], min(train.validation_score(r) for r in second["rows"] if "val_global" in r))
+
+            # Back "here": relative folders are taken from the caller's directory, as typed.
+            result = subprocess.run(["bash", str(COLLECT), "out2", "run", "models/student"], cwd=scratch,
+                                    env=dict(os.environ, HFLOC_VENV=str(pathlib.Path(sys.executable).parent.parent)),
+                                    capture_output=True, text=True, timeout=600)
+            self.assertEqual(result.returncode, 0, f"{result.stdout}\n{result.stderr}")
+            for folder in ("models/student", "models/student-best"):
+                for name in ("hfnet-fp32.onnx", "hfnet-int8.onnx", "hfnet.json"):
+                    self.assertTrue((scratch / folder / name).is_file(), f"{folder}/{name}")
+            self.assertTrue((scratch / "run" / "checkpoint.pt").is_file())
 
     def test_a_bundle_whose_image_is_missing_is_refused_by_name(self):
         with tempfile.TemporaryDirectory() as scratch:

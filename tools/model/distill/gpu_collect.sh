@@ -15,10 +15,9 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../../.." && pwd)"
 python="${HFLOC_VENV:-$repo/.venv}/bin/python"
 files_at="${1:?usage: gpu_collect.sh FILES_AT [RUN_DIR] [MODEL_DIR]}"
-run_dir="$(mkdir -p "${2:-$repo/build/cache/distill/run-gpu}" && cd "${2:-$repo/build/cache/distill/run-gpu}" && pwd)"
-model_dir="${3:-$repo/build/models/student-gpu}"
-mkdir -p "$(dirname "$model_dir")"  # made absolute here: the export runs from tools/model
-model_dir="$(cd "$(dirname "$model_dir")" && pwd)/$(basename "$model_dir")"
+absolute() { mkdir -p "$1" && (cd "$1" && pwd); }  # as typed, before the export's cd tools/model
+run_dir="$(absolute "${2:-$repo/build/cache/distill/run-gpu}")"
+model_dir="$(absolute "${3:-$repo/build/models/student-gpu}")"
 
 parts=("$files_at"/checkpoint.pt.part-*)
 if [[ ! -e "${parts[0]}" ]]; then

@@ -9,6 +9,9 @@
 //! - `place`: the localizer's case on the fountain-P11 map: 1,000 and 2,000 queries of 128
 //!   dimensions against a place of 8,192 observations in 10 reference images, searched as
 //!   10 row blocks in place (`match_row_blocks`), a point's observations spread over them.
+//! - `projection`: the localizer's second matching of that place, by projection from the
+//!   first pose (`ProjectionMatcher`, 6 px): the 2,048 points spread over a 1024x683 frame at
+//!   4-12 m, 2,000 keypoints at random in it.
 
 use std::time::Duration;
 
@@ -16,9 +19,13 @@ use criterion::{
     BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main,
 };
 use hfloc_benches as support;
+use hfloc_core::camera::Camera;
 use hfloc_core::matching::{
-    DEFAULT_TILE_ROWS, DbDescriptors, LandmarkMatcher, MatchBuffer, RowBlock, RowBlocks,
+    DEFAULT_TILE_ROWS, DbDescriptors, LandmarkMatcher, MatchBuffer, ProjectionMatcher,
+    ProjectionSearch, RowBlock, RowBlocks,
 };
+use hfloc_core::pose::Pose;
+use hfloc_core::rng::Rng;
 
 const QUERIES: usize = 2_000;
 const DIM: usize = 256;
@@ -197,9 +204,76 @@ fn place(c: &mut Criterion) {
     group.finish();
 }
 
+fn projection(c: &mut Criterion) {
+    let queries = PLACE_QUERIES[PLACE_QUERIES.len() - 1];
+    let camera = match Camera::from_colmap("PINHOLE", 1024, 683, &[919.8, 921.8, 506.6, 335.4]) {
+        Ok(camera) => camera,
+        Err(e) => return support::skip("projection", e),
+    };
+    let mut matcher = match ProjectionMatcher::new(queries, PLACE_DIM) {
+        Ok(m) => m,
+        Err(e) => return support::skip("projection", e),
+    };
+    let obs = support::observations(PLACE_ROWS, PLACE_DIM, 4, queries, 77);
+    let f16 = support::to_f16(&obs.db);
+    let blocks = place_blocks(DbDescriptors::F16(&f16), &obs.db_point, PLACE_DIM);
+    let mut rng = Rng::new(78);
+    let n_points = obs.db_point.iter().max().map_or(0, |&p| p as usize + 1);
+    let points: Vec<[f32; 3]> = (0..n_points)
+        .map(|_| {
+            let depth = rng.uniform(4.0, 12.0);
+            let x = (rng.uniform(0.0, 1024.0) - 506.6) / 919.8 * depth;
+            let y = (rng.uniform(0.0, 683.0) - 335.4) / 921.8 * depth;
+            [x as f32, y as f32, depth as f32]
+        })
+        .collect();
+    let keypoints: Vec<[f32; 2]> = (0..queries)
+        .map(|_| {
+            [
+                rng.uniform(0.0, 1024.0) as f32,
+                rng.uniform(0.0, 683.0) as f32,
+            ]
+        })
+        .collect();
+    let search = ProjectionSearch {
+        radius_px: 6.0,
+        ratio: RATIO,
+        max_distance: 0.8,
+    };
+    let pose = Pose::identity();
+    let mut matches = MatchBuffer::with_capacity(queries);
+    let mut run = |matches: &mut MatchBuffer| {
+        matches.clear();
+        matcher.match_by_projection(
+            &camera,
+            &pose,
+            &keypoints,
+            &obs.queries,
+            &blocks,
+            &points,
+            &search,
+            matches,
+        )
+    };
+    match run(&mut matches) {
+        Ok(stats) if support::measuring() => eprintln!(
+            "projection: {} of {} keypoints matched",
+            stats.matched, stats.queries
+        ),
+        Ok(_) => {}
+        Err(e) => return support::skip("projection", e),
+    }
+    let mut group = c.benchmark_group("projection");
+    group.throughput(Throughput::Elements(PLACE_ROWS as u64));
+    group.bench_function(format!("{queries}x{PLACE_DIM}_f16/{PLACE_ROWS}"), |b| {
+        b.iter(|| run(&mut matches));
+    });
+    group.finish();
+}
+
 criterion_group! {
     name = benches;
     config = support::criterion();
-    targets = matching, place
+    targets = matching, place, projection
 }
 criterion_main!(benches);

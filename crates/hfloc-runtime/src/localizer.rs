@@ -1,7 +1,8 @@
 //! The coarse-to-fine localizer (HF-Net, Sarlin et al. 2019, section 3):
 //! features → PCA-reduced global retrieval of prior frames → covisibility clustering into
 //! places → per place, landmark-aware 2D-3D matching → P3P-RANSAC + refinement, stopping at
-//! the first place that yields a pose with enough inliers.
+//! the first place that yields a pose with enough inliers. That pose then seeds a second
+//! matching of the place by projection, and the pose is estimated again on those matches.
 //!
 //! Every buffer is sized in [`Localizer::new`] from the map and the
 //! keypoint cap, so [`Localizer::localize`] allocates nothing of its own.
@@ -11,10 +12,11 @@ use std::time::Instant;
 use hfloc_core::camera::Camera;
 use hfloc_core::covis::{CovisClusterer, Place};
 use hfloc_core::matching::{
-    DEFAULT_TILE_ROWS, DbDescriptors, LandmarkMatcher, MatchBuffer, RowBlock, RowBlocks,
+    DEFAULT_TILE_ROWS, DbDescriptors, LandmarkMatcher, MatchBuffer, ProjectionMatcher,
+    ProjectionSearch, RowBlock, RowBlocks,
 };
 use hfloc_core::pose::Pose;
-use hfloc_core::ransac::{PnpRansac, PnpRansacConfig};
+use hfloc_core::ransac::{PnpEstimate, PnpRansac, PnpRansacConfig};
 use hfloc_core::retrieval::{MAX_PRIORS, Pca, Prior, top_k};
 use hfloc_map::map::{DescriptorRows, MapView, NO_STAND_IN, ObservationsView};
 use hfloc_net::{FeatureExtractor, Features, NetError};
@@ -32,7 +34,21 @@ pub struct LocalizerConfig {
     pub max_places: usize,
     /// When the previous frame localized, try its place first and skip retrieval.
     pub temporal_prior: bool,
+    /// Once a place gives a pose, match its points again by projection from that pose and
+    /// re-estimate ([`hfloc_core::matching::ProjectionMatcher`]); `None` keeps the first pose.
+    pub projection_search: Option<ProjectionSearch>,
 }
+
+/// Default [`LocalizerConfig::projection_search`]: 6 px around each projected point, the
+/// paper's ratio, and no lone candidate farther than 0.8 (a cosine of 0.68). Chosen on the
+/// shared scenes (models/MODEL.md, "The second matching, by projection"): every radius from
+/// 4 to 8 px lowered the Strecha errors, and 6 px was the one that lost no query at any
+/// threshold.
+pub const DEFAULT_PROJECTION_SEARCH: ProjectionSearch = ProjectionSearch {
+    radius_px: 6.0,
+    ratio: 0.9,
+    max_distance: 0.8,
+};
 
 impl Default for LocalizerConfig {
     fn default() -> Self {
@@ -46,6 +62,7 @@ impl Default for LocalizerConfig {
             },
             max_places: MAX_PRIORS,
             temporal_prior: false,
+            projection_search: Some(DEFAULT_PROJECTION_SEARCH),
         }
     }
 }
@@ -115,7 +132,8 @@ pub struct Localization {
     /// World-to-camera pose (the best prior's when `status` is `CoarseOnly`).
     pub pose: Pose,
     pub inliers: usize,
-    /// 2D-3D matches in the chosen (or last tried) place.
+    /// 2D-3D matches in the chosen (or last tried) place: the second matching's, by
+    /// projection, when its pose was kept.
     pub matches: usize,
     /// Index of the chosen place in retrieval order (0 = best), or of the last one tried.
     /// When the temporal prior's place gave the pose (`used_temporal_prior`), the index that
@@ -163,6 +181,9 @@ pub struct Localizer<'m> {
     /// Matches of the current place; `db_row` is the map's observation row (the matcher
     /// reads each reference image's observations in place, as a row block).
     matches: MatchBuffer,
+    projection_matcher: ProjectionMatcher,
+    /// Matches by projection, swapped into `matches` when their pose is kept.
+    projected: MatchBuffer,
     keypoints_2d: Vec<[f32; 2]>,
     points_3d: Vec<[f32; 3]>,
     ransac: PnpRansac,
@@ -201,6 +222,19 @@ impl<'m> Localizer<'m> {
                 "ratio {} must be in (0, 1]",
                 config.ratio
             )));
+        }
+        if let Some(search) = config.projection_search {
+            let valid = search.radius_px.is_finite()
+                && search.radius_px > 0.0
+                && search.ratio > 0.0
+                && search.ratio <= 1.0
+                && search.max_distance.is_finite()
+                && search.max_distance >= 0.0;
+            if !valid {
+                return Err(LocalizeError::Config(format!(
+                    "projection search {search:?}: the radius must be positive, the ratio in (0, 1] and the distance limit finite and not negative"
+                )));
+            }
         }
         let dim = extractor.dim();
         if dim != map.local_desc_dim() {
@@ -242,6 +276,8 @@ impl<'m> Localizer<'m> {
             .map_err(|e| LocalizeError::Config(e.to_string()))?;
         let matcher = LandmarkMatcher::new(max_keypoints, dim, DEFAULT_TILE_ROWS)
             .map_err(|e| LocalizeError::Config(e.to_string()))?;
+        let projection_matcher = ProjectionMatcher::new(max_keypoints, dim)
+            .map_err(|e| LocalizeError::Config(e.to_string()))?;
         Ok(Self {
             features: extractor.new_features(),
             reduced: vec![0.0; map.reduced_global_dim()],
@@ -250,6 +286,8 @@ impl<'m> Localizer<'m> {
             clusterer: CovisClusterer::new(map.n_images(), map.n_points()),
             matcher,
             matches: MatchBuffer::with_capacity(max_keypoints),
+            projection_matcher,
+            projected: MatchBuffer::with_capacity(max_keypoints),
             keypoints_2d: Vec::with_capacity(max_keypoints),
             points_3d: Vec::with_capacity(max_keypoints),
             ransac,
@@ -448,30 +486,92 @@ impl<'m> Localizer<'m> {
             .map_err(|e| stage("matching")(e.to_string()))?;
         result.truncated |= stats.truncated > 0;
         result.matches = self.matches.len();
+        result.timings.matching_ms += ms(t);
+
+        let Some(estimate) = self.estimate_pose(camera, false, result) else {
+            return Ok(false);
+        };
+        let accepted = estimate.num_inliers >= self.config.ransac.min_inliers;
+        if accepted && let Some(search) = self.config.projection_search {
+            self.rematch_by_projection(&blocks, camera, &search, &estimate, result)?;
+        }
+        result.best_reference = self.vote_best_reference();
+        Ok(accepted)
+    }
+
+    /// P3P-RANSAC on `self.matches` (or on `self.projected` when `projected`), recording
+    /// the pose and inliers in `result`.
+    fn estimate_pose(
+        &mut self,
+        camera: &Camera,
+        projected: bool,
+        result: &mut Localization,
+    ) -> Option<PnpEstimate> {
+        let t = Instant::now();
+        let matches = if projected {
+            &self.projected
+        } else {
+            &self.matches
+        };
         self.keypoints_2d.clear();
         self.points_3d.clear();
         let xyz = self.map.points_xyz();
-        for m in self.matches.as_slice() {
+        for m in matches.as_slice() {
             self.keypoints_2d
                 .push(self.features.keypoints[m.query as usize]);
             self.points_3d.push(xyz[m.point as usize]);
         }
-        self.last_correspondences = self.matches.len();
-        result.timings.matching_ms += ms(t);
-
-        let t = Instant::now();
+        self.last_correspondences = matches.len();
         let estimate = self
             .ransac
             .estimate(camera, &self.keypoints_2d, &self.points_3d);
         result.timings.pnp_ms += ms(t);
-        let Ok(estimate) = estimate else {
-            return Ok(false);
-        };
+        let estimate = estimate.ok()?;
         result.truncated |= estimate.truncated;
         result.inliers = estimate.num_inliers;
         result.pose = estimate.pose;
-        result.best_reference = self.vote_best_reference();
-        Ok(estimate.num_inliers >= self.config.ransac.min_inliers)
+        Some(estimate)
+    }
+
+    /// Matches the place's points again by projection from `first`'s pose and estimates
+    /// the pose on those matches. It is kept when it has at least `first`'s inliers;
+    /// otherwise `first` is estimated again from the first matches (RANSAC reseeds on every
+    /// call, so it is the same pose) and the pose, inliers and matches are the first ones.
+    fn rematch_by_projection(
+        &mut self,
+        blocks: &RowBlocks<'m>,
+        camera: &Camera,
+        search: &ProjectionSearch,
+        first: &PnpEstimate,
+        result: &mut Localization,
+    ) -> Result<(), LocalizeError> {
+        let t = Instant::now();
+        self.projected.clear();
+        let stats = self
+            .projection_matcher
+            .match_by_projection(
+                camera,
+                &first.pose,
+                &self.features.keypoints,
+                &self.features.descriptors,
+                blocks,
+                self.map.points_xyz(),
+                search,
+                &mut self.projected,
+            )
+            .map_err(|e| stage("matching")(e.to_string()))?;
+        result.truncated |= stats.truncated > 0;
+        result.timings.matching_ms += ms(t);
+        match self.estimate_pose(camera, true, result) {
+            Some(second) if second.num_inliers >= first.num_inliers => {
+                std::mem::swap(&mut self.matches, &mut self.projected);
+                result.matches = self.matches.len();
+            }
+            _ => {
+                self.estimate_pose(camera, false, result);
+            }
+        }
+        Ok(())
     }
 
     /// The place's observations as row blocks read in place from the map (no copy): of each

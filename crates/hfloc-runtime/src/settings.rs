@@ -1,7 +1,8 @@
 //! The extractor settings shared by the map compiler and the device: one struct
 //! ([`ExtractorSettings`]) that `hfmap build` records in the map and `hfloc` reads back from
 //! it, the check that the model files are the ones the map was built with, and (feature
-//! `cli`) the one declaration of the model options both binaries flatten into their commands.
+//! `cli`) the one declaration of the model and localizer options both binaries flatten into
+//! their commands.
 //!
 //! Why here: this crate is where a map meets an extractor (the localizer already refuses a
 //! map whose descriptor sizes differ), and both binaries depend on it; the options are behind
@@ -229,9 +230,9 @@ pub fn check_model_files(
 }
 
 #[cfg(feature = "cli")]
-pub use cli::{DetectorArgs, InputSizeArgs, ModelArgs};
+pub use cli::{DetectorArgs, InputSizeArgs, LocalizerArgs, ModelArgs};
 
-/// The model options, declared once for `hfloc` and `hfmap`.
+/// The model and localizer options, declared once for `hfloc` and `hfmap`.
 #[cfg(feature = "cli")]
 mod cli {
     use std::path::PathBuf;
@@ -240,6 +241,52 @@ mod cli {
     use hfloc_net::{DetectorConfig, NetError};
 
     use super::{ExtractorSettings, FALLBACK_INPUT_SIZE, SettingsError, input_size};
+    use crate::localizer::{DEFAULT_PROJECTION_SEARCH, LocalizerConfig};
+
+    /// The localizer's parameters; the defaults are [`LocalizerConfig::default`]'s.
+    #[derive(Debug, Clone, clap::Args)]
+    pub struct LocalizerArgs {
+        /// Prior frames retrieved per query.
+        #[arg(long, default_value_t = LocalizerConfig::default().num_priors)]
+        pub num_priors: usize,
+        /// RANSAC reprojection threshold in pixels.
+        #[arg(long, default_value_t = LocalizerConfig::default().ransac.reprojection_threshold_px)]
+        pub ransac_threshold: f64,
+        /// Inliers needed to accept a pose.
+        #[arg(long, default_value_t = LocalizerConfig::default().ransac.min_inliers)]
+        pub min_inliers: usize,
+        /// Radius (px) of the second matching, by projection from the first pose; 0: off.
+        #[arg(long, default_value_t = DEFAULT_PROJECTION_SEARCH.radius_px)]
+        pub projection_radius: f32,
+        /// Ratio test of the matching by projection.
+        #[arg(long, default_value_t = DEFAULT_PROJECTION_SEARCH.ratio)]
+        pub projection_ratio: f32,
+        /// Largest descriptor distance the matching by projection accepts.
+        #[arg(long, default_value_t = DEFAULT_PROJECTION_SEARCH.max_distance)]
+        pub projection_max_distance: f32,
+    }
+
+    impl LocalizerArgs {
+        /// `base` with these parameters.
+        pub fn apply(&self, base: LocalizerConfig) -> LocalizerConfig {
+            LocalizerConfig {
+                num_priors: self.num_priors,
+                ransac: hfloc_core::ransac::PnpRansacConfig {
+                    reprojection_threshold_px: self.ransac_threshold,
+                    min_inliers: self.min_inliers,
+                    ..base.ransac
+                },
+                projection_search: (self.projection_radius > 0.0).then_some(
+                    hfloc_core::matching::ProjectionSearch {
+                        radius_px: self.projection_radius,
+                        ratio: self.projection_ratio,
+                        max_distance: self.projection_max_distance,
+                    },
+                ),
+                ..base
+            }
+        }
+    }
 
     /// Which model files run.
     #[derive(Debug, Clone, clap::Args)]

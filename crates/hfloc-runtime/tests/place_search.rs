@@ -1,6 +1,7 @@
 //! Which places the localizer tries, and what it reports about them: the temporal prior (a
 //! hit keeps its place index, a miss is not reported as used) and the frame budget (past the
-//! deadline no further place is tried; without one nothing changes).
+//! deadline no further place is tried; without one nothing changes); and what the second
+//! matching, by projection from the place's first pose, adds.
 //!
 //! The map is built from the CI test model's own features of two frames, with the global
 //! descriptors swapped: retrieval ranks the wrong image's place first, so the right place is
@@ -66,10 +67,13 @@ fn reduced(global: &[f32]) -> Vec<f16> {
 
 /// Image `i` observes the first keypoints of `observed[i]` (each its own point, on the
 /// keypoint's ray from an identity pose) and carries the global descriptor of `global[i]`.
+/// With `look_alikes`, image 0 also observes, for every even keypoint, a point behind the
+/// camera with that keypoint's descriptor: a row no ratio test can tell from the true one.
 fn map_data(
     extractor: &FeatureExtractor,
     observed: [&Features; 2],
     global: [&Features; 2],
+    look_alikes: bool,
 ) -> MapData {
     let dim = extractor.dim();
     let global_dim = extractor.global_dim();
@@ -147,6 +151,19 @@ fn map_data(
                     .map(|&x| f16::from_f32(x)),
             );
         }
+        if look_alikes && image == 0 {
+            for j in (0..n).step_by(2) {
+                let point = data.points_xyz.len() as u32;
+                data.points_xyz.push([0.0, 0.0, -1.0 - j as f32]);
+                data.point_image_indices.push(0);
+                data.point_image_offsets
+                    .push(data.point_image_indices.len() as u32);
+                data.obs_point.push(point);
+                data.obs_xy.push(features.keypoints[j]);
+                descriptors
+                    .extend_from_within((start as usize + j) * dim..(start as usize + j + 1) * dim);
+            }
+        }
         data.images.push(MapImage {
             name: format!("frame{image}.jpg"),
             camera: 0,
@@ -167,9 +184,16 @@ struct Scene {
     first: GrayImage,
     /// Observed by image 1, retrieved as image 0.
     second: GrayImage,
+    /// Keypoints of `first` that image 0 observes.
+    observed: usize,
 }
 
 fn scene() -> Scene {
+    scene_with(false)
+}
+
+/// [`scene`], with `map_data`'s look-alike rows when asked.
+fn scene_with(look_alikes: bool) -> Scene {
     let images = root().join("maps/fountain-P11/images");
     let first = load_gray(&images.join("0000.jpg")).unwrap();
     let mut second = load_gray(&images.join("0005.jpg")).unwrap();
@@ -185,12 +209,13 @@ fn scene() -> Scene {
     let [a, b] = &features;
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("place-search.hfmap");
-    write_map(&path, &map_data(&extractor, [a, b], [b, a])).unwrap();
+    write_map(&path, &map_data(&extractor, [a, b], [b, a], look_alikes)).unwrap();
     Scene {
         map: Map::open(&path).unwrap(),
         _dir: dir,
         first,
         second,
+        observed: a.len().min(POINTS_PER_IMAGE),
     }
 }
 
@@ -307,4 +332,51 @@ fn the_camera_loop_deadline_reaches_the_localizer() {
     };
     processor.process(&frame, &late);
     assert_eq!(processor.deadline_hits(), 1);
+}
+
+#[test]
+fn matching_by_projection_recovers_the_keypoints_whose_look_alikes_failed_the_ratio_test() {
+    let scene = scene_with(true);
+    let first_only = LocalizerConfig {
+        projection_search: None,
+        ..LocalizerConfig::default()
+    };
+    let mut without = Localizer::new(scene.map.view(), extractor(), first_only).unwrap();
+    let first = run(&mut without, &scene.first, None);
+    let mut with = localizer(&scene.map, false);
+    let second = run(&mut with, &scene.first, None);
+    assert_eq!(first.status, LocalizeStatus::Localized, "{first:?}");
+    assert_eq!(second.status, LocalizeStatus::Localized, "{second:?}");
+
+    // The first matching loses every even keypoint of the map's to its look-alike: only the
+    // odd ones can be inliers (the frame's other keypoints match nothing true).
+    let n = scene.observed;
+    let odd = n / 2;
+    assert!(
+        first.inliers <= odd && first.inliers >= odd * 9 / 10,
+        "{first:?}"
+    );
+    // By projection the look-alikes lie behind the camera, and the even keypoints return.
+    assert!(second.inliers >= n * 9 / 10, "{second:?} of {n}");
+    assert!(second.pose.translation.norm() < 1e-3, "{:?}", second.pose);
+    assert!(second.pose.rotation.angle() < 1e-4, "{:?}", second.pose);
+    let recovered = with
+        .correspondences()
+        .filter(|c| c.inlier && c.point < n as u32 && c.point % 2 == 0)
+        .count();
+    assert!(
+        recovered >= n / 2 * 9 / 10,
+        "{recovered} even keypoints of {n}"
+    );
+
+    // A search it could not run is refused when the localizer is built, not on every frame.
+    let bad = LocalizerConfig {
+        projection_search: Some(hfloc_core::matching::ProjectionSearch {
+            ratio: 1.5,
+            ..hfloc_runtime::localizer::DEFAULT_PROJECTION_SEARCH
+        }),
+        ..LocalizerConfig::default()
+    };
+    let err = Localizer::new(scene.map.view(), extractor(), bad).unwrap_err();
+    assert!(err.to_string().contains("ratio in (0, 1]"), "{err}");
 }

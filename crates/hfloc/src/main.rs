@@ -12,7 +12,7 @@ use hfloc_map::atomic::write_atomically;
 use hfloc_map::{Map, colmap};
 use hfloc_net::load_gray;
 use hfloc_runtime::localizer::{LocalizeStatus, Localizer, LocalizerConfig, StageTimings};
-use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, ModelArgs};
+use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, LocalizerArgs, ModelArgs};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -156,15 +156,8 @@ struct LocalizeArgs {
     /// Output poses, `NAME QW QX QY QZ TX TY TZ` (world-to-camera), written atomically.
     #[arg(long)]
     out: PathBuf,
-    /// Prior frames retrieved per query.
-    #[arg(long, default_value_t = 10)]
-    num_priors: usize,
-    /// RANSAC reprojection threshold in pixels.
-    #[arg(long, default_value_t = 12.0)]
-    ransac_threshold: f64,
-    /// Inliers needed to accept a pose.
-    #[arg(long, default_value_t = 12)]
-    min_inliers: usize,
+    #[command(flatten)]
+    localizer: LocalizerArgs,
     #[command(flatten)]
     arena: ArenaArgs,
 }
@@ -336,15 +329,7 @@ fn localize(args: &LocalizeArgs) -> Result<ExitCode> {
         .with_context(|| format!("map {}", args.map.display()))?
         .with_threads(args.threads)
         .load()?;
-    let config = LocalizerConfig {
-        num_priors: args.num_priors,
-        ransac: hfloc_core::ransac::PnpRansacConfig {
-            reprojection_threshold_px: args.ransac_threshold,
-            min_inliers: args.min_inliers,
-            ..LocalizerConfig::default().ransac
-        },
-        ..LocalizerConfig::default()
-    };
+    let config = args.localizer.apply(LocalizerConfig::default());
     let mut localizer = Localizer::new(map, extractor, config)
         .with_context(|| format!("map {}", args.map.display()))?;
     hfloc_net::arena::trim_system_heap();

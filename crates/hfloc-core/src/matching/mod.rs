@@ -25,6 +25,7 @@
 mod aarch64;
 mod kernel;
 mod portable;
+mod projection;
 mod search;
 #[cfg(test)]
 mod tests;
@@ -34,6 +35,7 @@ mod x86;
 use half::f16;
 
 pub(crate) use portable::{dot_centred, dot_f16, dot_f32, dot_i8};
+pub use projection::{GRID_COLUMNS, GRID_ROWS, ProjectionMatcher, ProjectionSearch};
 use search::{NearestTwo, Segment};
 
 /// Largest dimension for which the i8 kernel's i32 accumulation cannot overflow:
@@ -169,6 +171,17 @@ pub enum MatchError {
     /// Ratios outside (0, 1] either reject everything or accept everything.
     #[error("ratio test threshold {0} must be in (0, 1]")]
     InvalidRatio(f32),
+    /// Each keypoint needs exactly one descriptor row.
+    #[error("{keypoints} keypoints but {descriptors} descriptor rows")]
+    KeypointCountMismatch {
+        /// Keypoints given.
+        keypoints: usize,
+        /// Whole descriptor rows given.
+        descriptors: usize,
+    },
+    /// A search radius must be a finite, positive number of pixels.
+    #[error("search radius {0} px must be finite and positive")]
+    InvalidRadius(f32),
     /// An i8 scale must turn stored integers into finite, non-degenerate values.
     #[error("i8 descriptor scale {0} must be finite and positive")]
     InvalidScale(f32),

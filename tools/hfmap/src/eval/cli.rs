@@ -4,10 +4,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use hfloc_core::ransac::PnpRansacConfig;
 use hfloc_map::Map;
 use hfloc_runtime::localizer::LocalizerConfig;
-use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, ModelArgs};
+use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, LocalizerArgs, ModelArgs};
 
 use super::dark::DarkParams;
 use super::night::NightParams;
@@ -102,15 +101,8 @@ pub struct EvalArgs {
     /// Stand-in cosine of the maps it builds (`hfmap build --stand-in-cos`; 0: none).
     #[arg(long, default_value_t = DEFAULT_STAND_IN_COS)]
     pub stand_in_cos: f32,
-    /// Prior frames retrieved per query.
-    #[arg(long, default_value_t = LocalizerConfig::default().num_priors)]
-    pub num_priors: usize,
-    /// RANSAC reprojection threshold in pixels.
-    #[arg(long, default_value_t = 12.0)]
-    pub ransac_threshold: f64,
-    /// Inliers needed to accept a pose.
-    #[arg(long, default_value_t = 12)]
-    pub min_inliers: usize,
+    #[command(flatten)]
+    pub localizer: LocalizerArgs,
     #[command(flatten)]
     pub degradations: DegradationArgs,
     /// Skip the per-query match figures.
@@ -144,7 +136,6 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             conditions.push(c);
         }
     }
-    let defaults = LocalizerConfig::default();
     let config = EvalConfig {
         scenes,
         map: args.map.clone(),
@@ -154,16 +145,10 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
         stand_in_cos: args.stand_in_cos,
-        localizer: LocalizerConfig {
-            num_priors: args.num_priors,
-            ransac: PnpRansacConfig {
-                reprojection_threshold_px: args.ransac_threshold,
-                min_inliers: args.min_inliers,
-                ..defaults.ransac
-            },
+        localizer: args.localizer.apply(LocalizerConfig {
             temporal_prior: false,
-            ..defaults
-        },
+            ..LocalizerConfig::default()
+        }),
         conditions,
         degradations: args.degradations.degradations(),
         baselines: args.baseline.clone(),

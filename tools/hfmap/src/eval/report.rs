@@ -240,9 +240,15 @@ pub fn render_report(ctx: &ReportContext<'_>) -> String {
         config.inference_threads
     );
     let l = &config.localizer;
+    let projection = l.projection_search.map_or("off".to_string(), |p| {
+        format!(
+            "{} px, ratio {}, distance at most {}",
+            p.radius_px, p.ratio, p.max_distance
+        )
+    });
     let _ = writeln!(
         out,
-        "- localizer: {} priors, ratio {}, RANSAC {} px, {} inliers, temporal prior off (queries are independent)",
+        "- localizer: {} priors, ratio {}, RANSAC {} px, {} inliers, matching by projection {projection}, temporal prior off (queries are independent)",
         l.num_priors, l.ratio, l.ransac.reprojection_threshold_px, l.ransac.min_inliers
     );
     for (scene, map) in ctx.maps {

@@ -413,33 +413,13 @@ mod tests {
         let keypoints = [[320.0, 240.0]];
         let xyz = [point_at([321.0, 241.0], 1.0)];
         // unit(0, 1.0) is 45 degrees from the keypoint: distance 0.77.
-        assert_eq!(
-            run(
-                &keypoints,
-                &unit(0, 0.0),
-                &unit(0, 1.0),
-                &[0],
-                &xyz,
-                &SEARCH
-            )
-            .len(),
-            1
-        );
+        let lone = |search| run(&keypoints, &unit(0, 0.0), &unit(0, 1.0), &[0], &xyz, search);
+        assert_eq!(lone(&SEARCH).len(), 1);
         let strict = ProjectionSearch {
             max_distance: 0.5,
             ..SEARCH
         };
-        assert!(
-            run(
-                &keypoints,
-                &unit(0, 0.0),
-                &unit(0, 1.0),
-                &[0],
-                &xyz,
-                &strict
-            )
-            .is_empty()
-        );
+        assert!(lone(&strict).is_empty());
     }
 
     #[test]
@@ -565,20 +545,23 @@ mod tests {
         let (camera, pose) = (camera(), Pose::identity());
         let two = [[1.0, 1.0], [2.0, 2.0]];
         let descriptors = [unit(0, 0.0), unit(0, 0.0)].concat();
-        let err = matcher
-            .match_by_projection(
-                &camera,
-                &pose,
-                &two,
-                &descriptors,
-                &[],
-                &[],
-                &SEARCH,
-                &mut out,
-            )
-            .unwrap_err();
+        let mut refuse =
+            |keypoints: &[[f32; 2]], descriptors: &[f32], search: &ProjectionSearch| {
+                matcher
+                    .match_by_projection(
+                        &camera,
+                        &pose,
+                        keypoints,
+                        descriptors,
+                        &[],
+                        &[],
+                        search,
+                        &mut out,
+                    )
+                    .unwrap_err()
+            };
         assert_eq!(
-            err,
+            refuse(&two, &descriptors, &SEARCH),
             MatchError::TooManyQueries {
                 queries: 2,
                 capacity: 1
@@ -588,33 +571,12 @@ mod tests {
             radius_px: 0.0,
             ..SEARCH
         };
-        let err = matcher
-            .match_by_projection(
-                &camera,
-                &pose,
-                &two[..1],
-                &descriptors[..DIM],
-                &[],
-                &[],
-                &zero,
-                &mut out,
-            )
-            .unwrap_err();
-        assert_eq!(err, MatchError::InvalidRadius(0.0));
-        let err = matcher
-            .match_by_projection(
-                &camera,
-                &pose,
-                &two[..1],
-                &descriptors,
-                &[],
-                &[],
-                &SEARCH,
-                &mut out,
-            )
-            .unwrap_err();
         assert_eq!(
-            err,
+            refuse(&two[..1], &descriptors[..DIM], &zero),
+            MatchError::InvalidRadius(0.0)
+        );
+        assert_eq!(
+            refuse(&two[..1], &descriptors, &SEARCH),
             MatchError::KeypointCountMismatch {
                 keypoints: 1,
                 descriptors: 2

@@ -17,11 +17,11 @@ pub struct ModelConfig {
     /// Threads for tract's matrix products and hfloc's int8 convolutions; 1 keeps inference on
     /// the calling thread.
     pub threads: usize,
-    /// Run depthwise 3x3 convolutions and their ReLU6 as hfloc's fused operator, an int8
-    /// network's convolutions (with AVX2 or VNNI) and casts on hfloc's kernels, and (with one
-    /// thread) large MobileNetV2 blocks in bands of rows ([`crate::fused`]), instead of tract's
-    /// generic operators on whole tensors. On by default; off measures and tests against
-    /// tract's own.
+    /// Run depthwise 3x3 convolutions and their ReLU6 as hfloc's fused operator, full f32 3x3
+    /// convolutions as Winograd tiles around tract's products, an int8 network's convolutions
+    /// (with AVX2 or VNNI) and casts on hfloc's kernels, and (with one thread) large
+    /// MobileNetV2 blocks in bands of rows ([`crate::fused`]), instead of tract's generic
+    /// operators on whole tensors. On by default; off measures and tests against tract's own.
     pub fuse_depthwise: bool,
 }
 
@@ -203,6 +203,8 @@ impl Model {
             .map_err(load_err)?;
         if config.fuse_depthwise {
             let fused = crate::fused::fuse_depthwise(&mut typed).map_err(load_err)?;
+            let winograd = crate::fused::winograd_convolutions(&mut typed, config.threads <= 1)
+                .map_err(load_err)?;
             let quantized =
                 crate::fused::fuse_quantized_convolutions(&mut typed).map_err(load_err)?;
             let casts = crate::fused::fuse_casts(&mut typed).map_err(load_err)?;
@@ -216,7 +218,8 @@ impl Model {
             log::debug!(
                 "{}: {fused} depthwise convolutions fused, {quantized} int8 convolutions and \
                  {casts} int8 casts on hfloc's kernels ({cast_depthwise} depthwise with \
-                 theirs), {banded} blocks banded",
+                 theirs), {winograd} 3x3 convolutions as Winograd F(4x4, 3x3), {banded} blocks \
+                 banded",
                 path.display()
             );
         }

@@ -274,14 +274,15 @@ fn operator_profile_times_every_convolution_and_counts_its_multiply_adds() {
     );
 }
 
-/// `path` at `height x width`, fed the fountain image, with hfloc's fused depthwise operator on
-/// or off: the outputs, and how many nodes of the plan are each depthwise operator.
+/// `path` at `height x width`, fed the fountain image, with hfloc's operators on or off: the
+/// outputs, how many nodes of the plan are each depthwise operator, and how many 3x3
+/// convolutions run as Winograd tiles, and in how many bands of rows in all.
 fn run_with_fusion(
     path: &Path,
     height: usize,
     width: usize,
     fuse: bool,
-) -> (Vec<Vec<f32>>, usize, usize) {
+) -> (Vec<Vec<f32>>, usize, usize, (usize, usize)) {
     let config = ModelConfig {
         height,
         width,
@@ -296,28 +297,48 @@ fn run_with_fusion(
     drop(outputs);
     let profile = model.profile(1).unwrap();
     let count = |op: &str| profile.iter().filter(|n| n.op == op).count();
-    (values, count("hfloc.Depthwise3x3"), count("DepthWiseConv"))
+    (
+        values,
+        count("hfloc.Depthwise3x3"),
+        count("DepthWiseConv"),
+        (
+            profile
+                .iter()
+                .filter(|n| n.op == "hfloc.WinogradOutput" && n.name.ends_with("rows0.output"))
+                .count(),
+            count("hfloc.WinogradOutput"),
+        ),
+    )
 }
 
 /// The shipped student (fp32, and the int8 file whose depthwise convolutions stay f32) runs
 /// every depthwise convolution through the fused operator, and its outputs are tract's own to
-/// float rounding. fp32 also computes its large blocks in bands of rows (a fused node per band);
-/// int8's blocks expand through quantised products, which stay whole.
+/// float rounding. fp32 also computes its large blocks in bands of rows (a fused node per band)
+/// and its two 128-channel 3x3 head convolutions as Winograd tiles, each in bands too; int8's blocks expand
+/// through quantised products, which stay whole, and its quantised heads stay on those.
 #[test]
 fn fused_depthwise_replaces_every_float_depthwise_convolution_and_keeps_the_outputs() {
-    for (file, height, width, banded) in [
-        ("hfnet-fp32.onnx", 240, 320, true),
-        ("hfnet-int8.onnx", 128, 160, false),
+    for (file, height, width, banded, heads) in [
+        ("hfnet-fp32.onnx", 240, 320, true, 2),
+        ("hfnet-int8.onnx", 128, 160, false, 0),
     ] {
         let path = root().join("models").join(file);
-        let (fused, ours, tracts) = run_with_fusion(&path, height, width, true);
-        let (reference, none, all) = run_with_fusion(&path, height, width, false);
+        let (fused, ours, tracts, (winograd, bands)) = run_with_fusion(&path, height, width, true);
+        let (reference, none, all, (unrewritten, _)) = run_with_fusion(&path, height, width, false);
         let expected = if banded { ours > 17 } else { ours == 17 };
         assert!(
             expected && tracts == 0,
             "{file}: {ours} fused / {tracts} tract depthwise nodes"
         );
-        assert_eq!((none, all), (0, 17), "{file}: with fusion off");
+        assert!(
+            winograd == heads && (bands > heads) == (banded && heads > 0),
+            "{file}: {winograd} 3x3 convolutions as Winograd tiles, in {bands} bands"
+        );
+        assert_eq!(
+            (none, all, unrewritten),
+            (0, 17, 0),
+            "{file}: with fusion off"
+        );
         for (got, want) in fused.iter().zip(&reference) {
             let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
             let worst = got

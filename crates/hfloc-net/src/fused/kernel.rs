@@ -77,7 +77,7 @@ impl Clamp {
     };
 
     #[inline(always)]
-    fn apply(self, x: f32) -> f32 {
+    pub fn apply(self, x: f32) -> f32 {
         x.max(self.lo).min(self.hi)
     }
 }

@@ -1,9 +1,10 @@
 //! hfloc's own operator in tract's graph, and the graph rewrites that use it.
 //!
 //! tract 0.23 runs a depthwise convolution through a generic zone walker (2.5-4.6 GMAC/s on
-//! the student, BENCHMARKS.md) and the ReLU6 after it as a second pass over the tensor, and it
-//! computes every tensor for the whole image before the next node reads it. Two rewrites of the
-//! decluttered graph, before tract optimises it:
+//! the student, BENCHMARKS.md) and the ReLU6 after it as a second pass over the tensor, it
+//! computes every tensor for the whole image before the next node reads it, and it runs a full
+//! 3x3 convolution as an im2col product, nine multiply-adds per output and input channel.
+//! Rewrites of the decluttered graph, before tract optimises it:
 //!
 //! - [`fuse_depthwise`]: each `Conv` with one group per channel, a 3x3 kernel, one pixel of
 //!   padding and stride 1 or 2, with the `Max`/`Min` pair after it, becomes one [`Depthwise3x3`]
@@ -13,6 +14,9 @@
 //! - [`band_blocks`]: each MobileNetV2 block whose expanded activations are large is computed
 //!   in bands of rows, so those activations exist a band at a time and stay in cache between
 //!   the expansion and the depthwise convolution.
+//! - [`winograd_convolutions`]: each f32 3x3 convolution of stride 1 with 16 or more channels on
+//!   each side (the student's two head convolutions) becomes Winograd F(4x4, 3x3) tiles around a
+//!   batched product on tract's kernels, a quarter of the multiply-adds ([`winograd`]).
 //! - [`fuse_quantized_convolutions`]: on x86_64 with AVX2 or AVX-512 VNNI and on aarch64 with
 //!   `sdot`, each int8 1x1 and full 3x3 convolution becomes one [`QConv`] node ([`qconv`],
 //!   [`qkernel`]).
@@ -24,6 +28,7 @@ pub mod kernel;
 pub mod qconv;
 pub mod qkernel;
 pub mod quantize;
+pub mod winograd;
 
 use std::collections::HashMap;
 
@@ -39,6 +44,7 @@ use tract_onnx::tract_core::{as_op, op_as_typed_op, op_out_of_plan};
 use kernel::{Clamp, Geometry, Kernel};
 pub use qconv::{QConv, fuse_quantized_convolutions, rewrite_quantized_convolutions};
 pub use quantize::{Cast, fuse_casts};
+pub use winograd::winograd_convolutions;
 
 /// The fused operator. Inputs: the activations, channel-first (`[C, H, W]`, tract's layout on
 /// x86) or channel-last (`[H, W, C]`, its layout on aarch64), either with a leading batch axis

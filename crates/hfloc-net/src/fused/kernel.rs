@@ -4,7 +4,9 @@
 //! Padding is one pixel of zeros on each side and the stride 1 or 2: the depthwise layers of
 //! MobileNetV2. The portable kernel is the reference the vector kernels are tested against.
 //! Channel-first, the vector kernels run the interior columns (every tap inside the row) and
-//! hand the first and last columns back to the portable one; rows above or below the image get
+//! hand the first and last columns back to the portable one, but for the columns between the
+//! last whole vector and the last column, which one more vector overlapping it computes in the
+//! portable kernel's arithmetic; rows above or below the image get
 //! zero weights, so every row takes the same path.
 
 /// The shape of one convolution: `channels` planes of `in_h x in_w` in, `out_h x out_w` out.
@@ -376,6 +378,28 @@ fn vector_columns(geometry: &Geometry, lanes: usize) -> usize {
     n
 }
 
+/// The start of one more vector of `lanes` outputs after the `covered` columns from column 1
+/// on ([`vector_columns`]), overlapping the last of them: the largest start whose loads stay
+/// inside the row, when it reaches past them. Its columns past `1 + covered` then need no
+/// portable kernel, which leaves at most the last column (its right tap is padding) instead of
+/// up to `lanes` columns: on the deep layers' narrow planes (20 and 40 columns) those scalar
+/// columns cost more than the vectors.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+#[inline(always)]
+fn overlapping_vector(geometry: &Geometry, lanes: usize, covered: usize) -> Option<usize> {
+    if covered == 0 {
+        return None;
+    }
+    // The largest start that `vector_columns`' condition admits.
+    let w = geometry.in_w;
+    let last = if geometry.stride == 1 {
+        w - lanes - 1
+    } else {
+        (w - 2 * lanes) / 2
+    };
+    (last + lanes > 1 + covered).then_some(last)
+}
+
 // The vector kernels load and store through fixed-size arrays taken by reference and
 // reinterpreted by value, not through `_mm*_loadu_*` or raw pointers: the dev profile keeps
 // debug assertions on for our crates, where `read_unaligned`, `pointer::add` and raw-pointer
@@ -428,7 +452,10 @@ fn portable_tail(
 mod x86 {
     use std::arch::x86_64::*;
 
-    use super::{Clamp, Geometry, lanes, lanes_mut, portable, portable_tail, vector_columns};
+    use super::{
+        Clamp, Geometry, lanes, lanes_mut, overlapping_vector, portable, portable_tail,
+        vector_columns,
+    };
 
     #[inline(always)]
     fn load(row: &[f32], at: usize) -> __m256 {
@@ -454,19 +481,39 @@ mod x86 {
     }
 
     /// One kernel row's three taps (`w`, vectors) times the row's input at output columns
-    /// `ox .. ox + 8`, added to `acc`. A macro, not a function: a `target_feature` function is
-    /// not inlined at this profile's opt-level, and the call spilled every vector.
-    macro_rules! row_taps {
-        ($stride:expr, $acc:expr, $row:expr, $ox:expr, $w:expr) => {{
-            let (row, ox, w): (&[f32], usize, &[__m256; 3]) = ($row, $ox, $w);
-            let (left, centre, right) = if $stride == 1 {
+    /// `ox .. ox + 8`, added to `acc`: fused multiply-adds, or with `unfused` a multiply then an
+    /// add, in the portable kernel's order (its exact values). A macro, not a function: a
+    /// `target_feature` function is not inlined at this profile's opt-level, and the call
+    /// spilled every vector.
+    /// The left, centre and right taps' inputs of output columns `ox .. ox + 8`.
+    macro_rules! row_loads {
+        ($stride:expr, $row:expr, $ox:expr) => {{
+            let (row, ox): (&[f32], usize) = ($row, $ox);
+            if $stride == 1 {
                 (load(row, ox - 1), load(row, ox), load(row, ox + 1))
             } else {
                 let base = 2 * ox;
                 let (centre, right) = deinterleave(load(row, base), load(row, base + 8));
                 let (_, left) = deinterleave(load(row, base - 2), load(row, base + 6));
                 (left, centre, right)
-            };
+            }
+        }};
+    }
+
+    macro_rules! row_taps {
+        ($stride:expr, $acc:expr, $row:expr, $ox:expr, $w:expr) => {
+            row_taps!($stride, $acc, $row, $ox, $w, fused)
+        };
+        ($stride:expr, $acc:expr, $row:expr, $ox:expr, $w:expr, unfused) => {{
+            let (row, ox, w): (&[f32], usize, &[__m256; 3]) = ($row, $ox, $w);
+            let (left, centre, right) = row_loads!($stride, row, ox);
+            let acc = _mm256_add_ps($acc, _mm256_mul_ps(w[0], left));
+            let acc = _mm256_add_ps(acc, _mm256_mul_ps(w[1], centre));
+            _mm256_add_ps(acc, _mm256_mul_ps(w[2], right))
+        }};
+        ($stride:expr, $acc:expr, $row:expr, $ox:expr, $w:expr, fused) => {{
+            let (row, ox, w): (&[f32], usize, &[__m256; 3]) = ($row, $ox, $w);
+            let (left, centre, right) = row_loads!($stride, row, ox);
             let acc = _mm256_fmadd_ps(w[0], left, $acc);
             let acc = _mm256_fmadd_ps(w[1], centre, acc);
             _mm256_fmadd_ps(w[2], right, acc)
@@ -534,6 +581,7 @@ mod x86 {
     ) {
         let out_w = geometry.out_w();
         let vector = vector_columns(geometry, 8);
+        let overlap = overlapping_vector(geometry, 8, vector);
         let (lo, hi, b) = (
             _mm256_set1_ps(clamp.lo),
             _mm256_set1_ps(clamp.hi),
@@ -567,6 +615,20 @@ mod x86 {
                     unsafe { std::mem::transmute::<__m256, [f32; 8]>(value) };
                 ox += 8;
             }
+            if let Some(last) = overlap {
+                let acc = row_taps!(STRIDE, b, rows[0].0, last, w[0], unfused);
+                let acc = row_taps!(STRIDE, acc, rows[1].0, last, w[1], unfused);
+                let acc = row_taps!(STRIDE, acc, rows[2].0, last, w[2], unfused);
+                // SAFETY: as in `load`.
+                let value = unsafe {
+                    std::mem::transmute::<__m256, [f32; 8]>(_mm256_min_ps(
+                        _mm256_max_ps(acc, lo),
+                        hi,
+                    ))
+                };
+                out_row[ox..last + 8].copy_from_slice(&value[ox - last..]);
+                ox = last + 8;
+            }
             portable::edges(geometry, rows, out_row, ox, bias, clamp);
         }
     }
@@ -576,12 +638,33 @@ mod x86 {
 mod aarch64 {
     use std::arch::aarch64::*;
 
-    use super::{Clamp, Geometry, lanes, lanes_mut, portable, portable_tail, vector_columns};
+    use super::{
+        Clamp, Geometry, lanes, lanes_mut, overlapping_vector, portable, portable_tail,
+        vector_columns,
+    };
 
     #[inline(always)]
     fn load(row: &[f32], at: usize) -> float32x4_t {
         // SAFETY: [f32; 4] and float32x4_t have the same size and every bit pattern is valid.
         unsafe { std::mem::transmute::<[f32; 4], float32x4_t>(lanes::<4>(row, at)) }
+    }
+
+    /// The left, centre and right taps' inputs of output columns `ox .. ox + 4`.
+    macro_rules! row_loads {
+        ($stride:expr, $row:expr, $ox:expr) => {{
+            let (row, ox): (&[f32], usize) = ($row, $ox);
+            if $stride == 1 {
+                (load(row, ox - 1), load(row, ox), load(row, ox + 1))
+            } else {
+                let (here, next) = (load(row, 2 * ox), load(row, 2 * ox + 4));
+                let (before, after) = (load(row, 2 * ox - 2), load(row, 2 * ox + 2));
+                (
+                    vuzp2q_f32(before, after),
+                    vuzp1q_f32(here, next),
+                    vuzp2q_f32(here, next),
+                )
+            }
+        }};
     }
 
     /// One channel-last output pixel, four channels per step (see `portable::pixel`).
@@ -643,6 +726,7 @@ mod aarch64 {
     ) {
         let out_w = geometry.out_w();
         let vector = vector_columns(geometry, 4);
+        let overlap = overlapping_vector(geometry, 4, vector);
         let (lo, hi, b) = (
             vdupq_n_f32(clamp.lo),
             vdupq_n_f32(clamp.hi),
@@ -654,17 +738,7 @@ mod aarch64 {
             while ox < 1 + vector {
                 let mut acc = b;
                 for (row, w) in rows {
-                    let (left, centre, right) = if STRIDE == 1 {
-                        (load(row, ox - 1), load(row, ox), load(row, ox + 1))
-                    } else {
-                        let (here, next) = (load(row, 2 * ox), load(row, 2 * ox + 4));
-                        let (before, after) = (load(row, 2 * ox - 2), load(row, 2 * ox + 2));
-                        (
-                            vuzp2q_f32(before, after),
-                            vuzp1q_f32(here, next),
-                            vuzp2q_f32(here, next),
-                        )
-                    };
+                    let (left, centre, right) = row_loads!(STRIDE, row, ox);
                     acc = vfmaq_n_f32(acc, left, w[0]);
                     acc = vfmaq_n_f32(acc, centre, w[1]);
                     acc = vfmaq_n_f32(acc, right, w[2]);
@@ -674,6 +748,21 @@ mod aarch64 {
                 *lanes_mut::<4>(out_row, ox) =
                     unsafe { std::mem::transmute::<float32x4_t, [f32; 4]>(value) };
                 ox += 4;
+            }
+            // As on x86: the overlapping vector in the portable kernel's arithmetic.
+            if let Some(last) = overlap {
+                let mut acc = b;
+                for (row, w) in rows {
+                    let (left, centre, right) = row_loads!(STRIDE, row, last);
+                    acc = vaddq_f32(acc, vmulq_n_f32(left, w[0]));
+                    acc = vaddq_f32(acc, vmulq_n_f32(centre, w[1]));
+                    acc = vaddq_f32(acc, vmulq_n_f32(right, w[2]));
+                }
+                let value = vminq_f32(vmaxq_f32(acc, lo), hi);
+                // SAFETY: as in `load`.
+                let value = unsafe { std::mem::transmute::<float32x4_t, [f32; 4]>(value) };
+                out_row[ox..last + 4].copy_from_slice(&value[ox - last..]);
+                ox = last + 4;
             }
             portable::edges(geometry, rows, out_row, ox, bias, clamp);
         }
@@ -817,6 +906,34 @@ mod tests {
                             max_diff(&got, &want) < 1e-5,
                             "{kernel:?} stride {stride} {channels}x{in_h}x{in_w}: off by {}",
                             max_diff(&got, &want)
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The columns past the vector loop's, which the overlapping vector now computes, keep the
+    /// portable kernel's values bit for bit (they were its columns), so the network's outputs
+    /// do not move with it.
+    #[test]
+    fn columns_after_the_vector_loop_keep_the_portable_kernels_exact_values() {
+        // The channel-first vector kernel's lanes.
+        const LANES: usize = if cfg!(target_arch = "aarch64") { 4 } else { 8 };
+        for stride in [1, 2] {
+            for in_w in 1..60 {
+                let g = Geometry::padded(2, 4, in_w, stride);
+                let input = values(in_w as u64, g.channels * g.in_plane());
+                let (weights, bias) = (values(3, g.channels * 9), values(5, g.channels));
+                let want = run(Kernel::Portable, &g, &input, &weights, &bias, Clamp::NONE);
+                let got = run(Kernel::best(), &g, &input, &weights, &bias, Clamp::NONE);
+                let (out_w, from) = (g.out_w(), 1 + vector_columns(&g, LANES).min(g.out_w()));
+                for (row, (got, want)) in got.chunks(out_w).zip(want.chunks(out_w)).enumerate() {
+                    for ox in (0..1).chain(from..out_w) {
+                        assert_eq!(
+                            got[ox].to_bits(),
+                            want[ox].to_bits(),
+                            "stride {stride}, width {in_w}, row {row}, column {ox}"
                         );
                     }
                 }

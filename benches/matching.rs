@@ -8,7 +8,8 @@
 //!   `HFLOC_BENCH_LARGE=1`.
 //! - `place`: the localizer's case on the fountain-P11 map: 1,000 and 2,000 queries of 128
 //!   dimensions against a place of 8,192 observations in 10 reference images, searched as
-//!   10 row blocks in place (`match_row_blocks`), a point's observations spread over them.
+//!   10 row blocks in place (`match_row_blocks`), a point's observations spread over them;
+//!   `_2threads`: the same matcher with its helper thread searching half the queries.
 //! - `projection`: the localizer's second matching of that place, by projection from the
 //!   first pose (`ProjectionMatcher`, 6 px): the 2,048 points spread over a 1024x683 frame at
 //!   4-12 m, 2,000 keypoints at random in it.
@@ -153,9 +154,11 @@ fn place_blocks<'a>(
 
 fn place(c: &mut Criterion) {
     let max_queries = PLACE_QUERIES[PLACE_QUERIES.len() - 1];
-    let mut matcher = match LandmarkMatcher::new(max_queries, PLACE_DIM, DEFAULT_TILE_ROWS) {
-        Ok(m) => m,
-        Err(e) => return support::skip("place", e),
+    // The calling thread alone, and with the helper thread searching half the queries.
+    let matcher = || LandmarkMatcher::new(max_queries, PLACE_DIM, DEFAULT_TILE_ROWS);
+    let mut matchers = match (matcher(), matcher().and_then(|m| m.with_helper_thread())) {
+        (Ok(one), Ok(two)) => [("", one), ("_2threads", two)],
+        (Err(e), _) | (_, Err(e)) => return support::skip("place", e),
     };
     let mut matches = MatchBuffer::with_capacity(max_queries);
     let obs = support::observations(PLACE_ROWS, PLACE_DIM, 4, max_queries, 77);
@@ -176,29 +179,31 @@ fn place(c: &mut Criterion) {
             ),
         ];
         for (name, db) in encodings {
-            let blocks = place_blocks(db, &obs.db_point, PLACE_DIM);
-            matches.clear();
-            match matcher.match_row_blocks(query, &blocks, RATIO, &mut matches) {
-                Ok(stats) if support::measuring() => eprintln!(
-                    "place/{name}/{queries}: {} of {} queries matched",
-                    stats.matched, stats.queries
-                ),
-                Ok(_) => {}
-                Err(e) => {
-                    support::skip(&format!("place/{name}"), e);
-                    continue;
+            for (threads, matcher) in &mut matchers {
+                let blocks = place_blocks(db, &obs.db_point, PLACE_DIM);
+                matches.clear();
+                match matcher.match_row_blocks(query, &blocks, RATIO, &mut matches) {
+                    Ok(stats) if support::measuring() => eprintln!(
+                        "place/{name}{threads}/{queries}: {} of {} queries matched",
+                        stats.matched, stats.queries
+                    ),
+                    Ok(_) => {}
+                    Err(e) => {
+                        support::skip(&format!("place/{name}"), e);
+                        continue;
+                    }
                 }
+                group.bench_with_input(
+                    BenchmarkId::new(format!("{queries}x{PLACE_DIM}_{name}{threads}"), PLACE_ROWS),
+                    &queries,
+                    |b, _| {
+                        b.iter(|| {
+                            matches.clear();
+                            matcher.match_row_blocks(query, &blocks, RATIO, &mut matches)
+                        });
+                    },
+                );
             }
-            group.bench_with_input(
-                BenchmarkId::new(format!("{queries}x{PLACE_DIM}_{name}"), PLACE_ROWS),
-                &queries,
-                |b, _| {
-                    b.iter(|| {
-                        matches.clear();
-                        matcher.match_row_blocks(query, &blocks, RATIO, &mut matches)
-                    });
-                },
-            );
         }
     }
     group.finish();

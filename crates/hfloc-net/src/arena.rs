@@ -282,6 +282,25 @@ unsafe impl GlobalAlloc for FrameArena {
         unsafe { System.alloc(layout) }
     }
 
+    /// Outside a frame, the system's zeroed allocation: a large block then comes as fresh
+    /// pages that become resident only when written, where the default (`alloc`, then zero
+    /// every byte) made resident at once the whole of each workspace sized for the largest
+    /// frame (the matchers' i8 buffers, which an f16 map never touches, among them).
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        if in_scope() {
+            // SAFETY: forwarded contract of `GlobalAlloc::alloc_zeroed`.
+            let p = unsafe { self.alloc(layout) };
+            if !p.is_null() {
+                // SAFETY: `p` is valid for `layout.size()` bytes.
+                unsafe { ptr::write_bytes(p, 0, layout.size()) };
+            }
+            return p;
+        }
+        count_system();
+        // SAFETY: forwarded contract of `GlobalAlloc::alloc_zeroed`.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+
     unsafe fn dealloc(&self, p: *mut u8, layout: Layout) {
         if in_region(p) {
             // SAFETY: a region block is a pool block allocated with `layout`.
@@ -408,6 +427,41 @@ mod tests {
             0,
             "blocks handed to two threads at once"
         );
+    }
+
+    /// A zeroed block is zero in a frame, where the pool hands back a block just written
+    /// and freed, and outside one, where it comes from the system's zeroed allocation.
+    #[test]
+    fn zeroed_blocks_are_zero_in_and_out_of_a_frame() {
+        assert!(reserve(REGION_BYTES));
+        let arena = FrameArena::new();
+        let size = 256 << 10;
+        let zeroed = |p: *mut u8| {
+            assert!(!p.is_null());
+            // SAFETY: `p` is a live block of `size` bytes.
+            unsafe { std::slice::from_raw_parts(p, size) }
+                .iter()
+                .all(|&b| b == 0)
+        };
+        scope(|| {
+            for _ in 0..3 {
+                // SAFETY: a valid non-zero layout; each block is freed with it.
+                unsafe {
+                    let dirty = arena.alloc(layout(size));
+                    ptr::write_bytes(dirty, 0xAB, size);
+                    arena.dealloc(dirty, layout(size));
+                    let p = arena.alloc_zeroed(layout(size));
+                    assert!(in_region(p) && zeroed(p));
+                    arena.dealloc(p, layout(size));
+                }
+            }
+        });
+        // SAFETY: as above.
+        unsafe {
+            let p = arena.alloc_zeroed(layout(size));
+            assert!(!in_region(p) && zeroed(p));
+            arena.dealloc(p, layout(size));
+        }
     }
 
     /// A block the pool cannot fit is refused (the allocator then falls back to the system),

@@ -37,6 +37,11 @@ pub struct LocalizerConfig {
     /// Once a place gives a pose, match its points again by projection from that pose and
     /// re-estimate ([`hfloc_core::matching::ProjectionMatcher`]); `None` keeps the first pose.
     pub projection_search: Option<ProjectionSearch>,
+    /// Threads that search a place's rows, 1 or 2: with 2, a second thread searches half of
+    /// each frame's keypoints ([`LandmarkMatcher::with_helper_thread`]), on the core that
+    /// inference on one thread leaves idle while the frame matches; the matches are the same.
+    /// A machine with one core searches on the calling thread either way.
+    pub matching_threads: usize,
 }
 
 /// Default [`LocalizerConfig::projection_search`]: 6 px around each projected point, the
@@ -63,6 +68,7 @@ impl Default for LocalizerConfig {
             max_places: MAX_PRIORS,
             temporal_prior: false,
             projection_search: Some(DEFAULT_PROJECTION_SEARCH),
+            matching_threads: 2,
         }
     }
 }
@@ -274,8 +280,22 @@ impl<'m> Localizer<'m> {
         let max_keypoints = extractor.max_keypoints();
         let ransac = PnpRansac::new(max_keypoints, config.ransac)
             .map_err(|e| LocalizeError::Config(e.to_string()))?;
-        let matcher = LandmarkMatcher::new(max_keypoints, dim, DEFAULT_TILE_ROWS)
+        let mut matcher = LandmarkMatcher::new(max_keypoints, dim, DEFAULT_TILE_ROWS)
             .map_err(|e| LocalizeError::Config(e.to_string()))?;
+        match config.matching_threads {
+            1 => {}
+            2 if std::thread::available_parallelism().map_or(1, usize::from) >= 2 => {
+                matcher = matcher
+                    .with_helper_thread()
+                    .map_err(|e| LocalizeError::Config(e.to_string()))?;
+            }
+            2 => log::debug!("one core: matching stays on the calling thread"),
+            n => {
+                return Err(LocalizeError::Config(format!(
+                    "matching_threads must be 1 or 2, not {n}"
+                )));
+            }
+        }
         let projection_matcher = ProjectionMatcher::new(max_keypoints, dim)
             .map_err(|e| LocalizeError::Config(e.to_string()))?;
         Ok(Self {

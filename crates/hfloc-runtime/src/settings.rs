@@ -264,6 +264,10 @@ mod cli {
         /// Largest descriptor distance the matching by projection accepts.
         #[arg(long, default_value_t = DEFAULT_PROJECTION_SEARCH.max_distance)]
         pub projection_max_distance: f32,
+        /// Threads that search a place's rows: 2 puts half of each frame's keypoints on a
+        /// second thread, 1 keeps matching on the calling thread.
+        #[arg(long, default_value_t = LocalizerConfig::default().matching_threads)]
+        pub matching_threads: usize,
     }
 
     impl LocalizerArgs {
@@ -283,6 +287,7 @@ mod cli {
                         max_distance: self.projection_max_distance,
                     },
                 ),
+                matching_threads: self.matching_threads,
                 ..base
             }
         }

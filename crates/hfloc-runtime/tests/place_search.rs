@@ -380,3 +380,34 @@ fn matching_by_projection_recovers_the_keypoints_whose_look_alikes_failed_the_ra
     let err = Localizer::new(scene.map.view(), extractor(), bad).unwrap_err();
     assert!(err.to_string().contains("ratio in (0, 1]"), "{err}");
 }
+
+/// The helper thread (the default) changes nothing a frame returns but its timings, and a
+/// thread count the matcher cannot use is refused when the localizer is built.
+#[test]
+fn one_and_two_matching_threads_localize_identically() {
+    let scene = scene_with(true);
+    let config = |matching_threads| LocalizerConfig {
+        matching_threads,
+        ..LocalizerConfig::default()
+    };
+    let mut serial = Localizer::new(scene.map.view(), extractor(), config(1)).unwrap();
+    let mut split = Localizer::new(scene.map.view(), extractor(), config(2)).unwrap();
+    // Twice: the helper's second job runs on the engine its first one left.
+    for _ in 0..2 {
+        let one = untimed(run(&mut serial, &scene.first, None));
+        let two = untimed(run(&mut split, &scene.first, None));
+        // Enough keypoints for the matcher to split them (it does from 128 on).
+        assert!(
+            one.status == LocalizeStatus::Localized && one.keypoints >= 128,
+            "{one:?}"
+        );
+        assert_eq!(one, two);
+    }
+    for bad in [0, 3] {
+        let err = Localizer::new(scene.map.view(), extractor(), config(bad)).unwrap_err();
+        assert!(
+            err.to_string().contains("matching_threads must be 1 or 2"),
+            "{err}"
+        );
+    }
+}

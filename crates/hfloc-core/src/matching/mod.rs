@@ -23,6 +23,7 @@
 
 #[cfg(target_arch = "aarch64")]
 mod aarch64;
+mod helper;
 mod kernel;
 mod portable;
 mod projection;
@@ -152,6 +153,9 @@ pub enum MatchError {
         /// Number of rows given.
         rows: usize,
     },
+    /// The operating system refused the matching helper thread.
+    #[error("cannot start the matching helper thread: {0}")]
+    HelperThread(String),
     /// The frame has more keypoints than the matcher was sized for.
     #[error("{queries} query descriptors exceed the matcher capacity of {capacity}")]
     TooManyQueries {
@@ -365,10 +369,15 @@ fn same_kind(a: &DbDescriptors<'_>, b: &DbDescriptors<'_>) -> bool {
 
 /// Per-frame 2D-3D matcher: every scratch buffer is allocated in [`LandmarkMatcher::new`],
 /// and matching never allocates.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct LandmarkMatcher {
     engine: NearestTwo,
+    /// With [`Self::with_helper_thread`]: a second thread and engine for half the queries.
+    helper: Option<helper::SearchHelper>,
 }
+
+/// Fewest queries worth handing half of to the helper thread (two query groups each).
+const MIN_SPLIT_QUERIES: usize = 4 * kernel::GROUP;
 
 impl LandmarkMatcher {
     /// Sizes the matcher for frames of up to `max_queries` descriptors of `dim` values,
@@ -377,7 +386,26 @@ impl LandmarkMatcher {
     pub fn new(max_queries: usize, dim: usize, tile: usize) -> Result<Self, MatchError> {
         Ok(Self {
             engine: NearestTwo::new(max_queries, dim, tile)?,
+            helper: None,
         })
+    }
+
+    /// The same matcher searching half of each frame's queries on a second thread, started
+    /// here and stopped when the matcher is dropped, with its own engine for them: for a
+    /// core that would otherwise sit idle while the frame matches. The matches are the same.
+    pub fn with_helper_thread(mut self) -> Result<Self, MatchError> {
+        let engine = NearestTwo::new(
+            self.engine.max_queries() / 2 + kernel::GROUP,
+            self.engine.dim(),
+            self.engine.tile_rows(),
+        )?;
+        self.helper = Some(helper::SearchHelper::start(engine)?);
+        Ok(self)
+    }
+
+    /// Whether a helper thread searches part of each frame's queries.
+    pub fn has_helper_thread(&self) -> bool {
+        self.helper.is_some()
     }
 
     /// Descriptor dimension this matcher was built for.
@@ -500,7 +528,20 @@ impl LandmarkMatcher {
                 rows,
             });
         }
-        self.engine.search(query, queries, &segments);
+        // Queries from `split` on were searched by the helper's engine, if any.
+        let split = match &mut self.helper {
+            Some(helper) if queries >= MIN_SPLIT_QUERIES => {
+                // The first part, whole groups, at least as large as the second.
+                let split = queries.div_ceil(kernel::GROUP).div_ceil(2) * kernel::GROUP;
+                debug_assert!(queries - split <= helper.max_queries());
+                helper.search(&mut self.engine, query, queries, split, &segments);
+                split
+            }
+            _ => {
+                self.engine.search(query, queries, &segments);
+                queries
+            }
+        };
 
         let starts = &starts[..blocks.len()];
         // (point, reported row) of a search position.
@@ -516,7 +557,12 @@ impl LandmarkMatcher {
             ..MatchStats::default()
         };
         for query_index in 0..queries {
-            let found = self.engine.neighbours(query_index);
+            let found = match &self.helper {
+                Some(helper) if query_index >= split => {
+                    helper.engine().neighbours(query_index - split)
+                }
+                _ => self.engine.neighbours(query_index),
+            };
             if !found.has_second() {
                 stats.rejected_by_ratio += 1;
                 continue;

@@ -802,3 +802,103 @@ fn matching_throughput() {
         );
     }
 }
+
+/// Half the queries searched on the helper thread give the serial search's matches and
+/// counts exactly, whatever the encoding, the query count (below, at and above the split
+/// threshold, partial query groups) and the row blocks.
+#[test]
+fn the_helper_thread_gives_the_serial_matches_exactly() {
+    let mut rng = TestRng::new(11);
+    let (rows, dim) = (320, 128);
+    let db = random_unit_rows(&mut rng, rows, dim);
+    let points: Vec<u32> = (0..rows as u32).map(|r| r / 2).collect();
+    let db_f16 = to_f16(&db);
+    let (db_i8, scale) = to_i8(&db);
+    let max_queries = 700;
+    let mut serial = LandmarkMatcher::new(max_queries, dim, 64).unwrap();
+    let mut split = LandmarkMatcher::new(max_queries, dim, 64)
+        .unwrap()
+        .with_helper_thread()
+        .unwrap();
+    assert!(split.has_helper_thread() && !serial.has_helper_thread());
+    for queries in [1, 127, 128, 129, 333, 700] {
+        // Noisy copies of database rows, so that some pass the ratio test and some do not.
+        let mut query = Vec::with_capacity(queries * dim);
+        for _ in 0..queries {
+            let base = rng.below(rows as u32) as usize;
+            let noise = 0.01 * rng.below(20) as f32;
+            let mut q: Vec<f32> = db[base * dim..(base + 1) * dim]
+                .iter()
+                .map(|&v| v + noise * rng.normal())
+                .collect();
+            normalise(&mut q);
+            query.extend(q);
+        }
+        for db in [
+            DbDescriptors::F32(&db),
+            DbDescriptors::F16(&db_f16),
+            DbDescriptors::I8 {
+                data: &db_i8,
+                scale,
+            },
+        ] {
+            let blocks = split_blocks(db, &points, dim);
+            let mut want = MatchBuffer::with_capacity(queries);
+            let mut got = MatchBuffer::with_capacity(queries);
+            let want_stats = serial
+                .match_row_blocks(&query, &blocks, 0.9, &mut want)
+                .unwrap();
+            let got_stats = split
+                .match_row_blocks(&query, &blocks, 0.9, &mut got)
+                .unwrap();
+            assert_eq!(
+                got_stats,
+                want_stats,
+                "{queries} queries, {}",
+                db.encoding()
+            );
+            assert_eq!(
+                got.as_slice(),
+                want.as_slice(),
+                "{queries} queries, {}",
+                db.encoding()
+            );
+            assert!(want_stats.matched > 0 && want_stats.rejected_by_ratio > 0 || queries < 128);
+        }
+    }
+}
+
+#[test]
+fn matching_with_the_helper_thread_allocates_on_neither_thread() {
+    let ClearMarginScene {
+        db, points, query, ..
+    } = clear_margin_scene();
+    let queries = query.len() / 128;
+    let mut matcher = LandmarkMatcher::new(queries.max(200), 128, 64)
+        .unwrap()
+        .with_helper_thread()
+        .unwrap();
+    // Enough queries to split: the scene's, repeated.
+    let query: Vec<f32> = query.iter().copied().cycle().take(200 * 128).collect();
+    let mut buffer = MatchBuffer::with_capacity(200);
+    let blocks = split_blocks(DbDescriptors::F32(&db), &points, 128);
+    matcher
+        .match_row_blocks(&query, &blocks, 0.9, &mut buffer)
+        .unwrap();
+    let before = matcher.helper.as_ref().unwrap().allocations();
+    let (allocations, ()) = allocations_during(|| {
+        for _ in 0..3 {
+            buffer.clear();
+            matcher
+                .match_row_blocks(&query, &blocks, 0.9, &mut buffer)
+                .unwrap();
+        }
+    });
+    assert_eq!(allocations, 0, "the calling thread allocated");
+    assert_eq!(
+        matcher.helper.as_ref().unwrap().allocations(),
+        before,
+        "the helper thread allocated"
+    );
+    assert!(!buffer.is_empty());
+}

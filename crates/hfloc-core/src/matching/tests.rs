@@ -19,6 +19,20 @@ fn to_i8(values: &[f32]) -> (Vec<i8>, f32) {
     )
 }
 
+/// The same rows as the three databases the matcher takes: f32, f16 and i8.
+fn encodings<'a>(
+    db: &'a [f32],
+    f16: &'a [f16],
+    i8: &'a [i8],
+    scale: f32,
+) -> [DbDescriptors<'a>; 3] {
+    [
+        DbDescriptors::F32(db),
+        DbDescriptors::F16(f16),
+        DbDescriptors::I8 { data: i8, scale },
+    ]
+}
+
 /// Straightforward f64 reference: every query's dot with every row, fully sorted.
 fn reference_scores(query: &[f32], db: &[f32], dim: usize) -> Vec<Vec<(f64, u32)>> {
     query
@@ -283,14 +297,7 @@ fn f32_f16_and_i8_databases_give_the_same_matches_when_margins_are_clear() {
     let db_f16 = to_f16(&db);
     let (db_i8, scale) = to_i8(&db);
     let mut matcher = LandmarkMatcher::new(expected.len(), dim, 100).unwrap();
-    let encodings = [
-        DbDescriptors::F32(&db),
-        DbDescriptors::F16(&db_f16),
-        DbDescriptors::I8 {
-            data: &db_i8,
-            scale,
-        },
-    ];
+    let encodings = encodings(&db, &db_f16, &db_i8, scale);
     let mut results = Vec::new();
     for db in encodings {
         let (matches, stats) = run(&mut matcher, &query, db, &points, 0.9);
@@ -505,14 +512,7 @@ fn ties_go_to_the_lowest_row_in_every_encoding() {
     let db_f16 = to_f16(&db);
     let (db_i8, scale) = to_i8(&db);
     let mut matcher = LandmarkMatcher::new(1, dim, 16).unwrap();
-    for db in [
-        DbDescriptors::F32(&db),
-        DbDescriptors::F16(&db_f16),
-        DbDescriptors::I8 {
-            data: &db_i8,
-            scale,
-        },
-    ] {
+    for db in encodings(&db, &db_f16, &db_i8, scale) {
         let (matches, _) = run(&mut matcher, &row, db, &points, 0.9);
         assert_eq!(matches.len(), 1);
         assert_eq!(matches[0].db_row, 0, "{}", db.encoding());
@@ -552,14 +552,7 @@ fn row_blocks_match_like_their_rows_gathered_and_report_their_own_row_numbers() 
     let db_f16 = to_f16(&db);
     let (db_i8, scale) = to_i8(&db);
     let mut matcher = LandmarkMatcher::new(query.len() / dim, dim, 64).unwrap();
-    for db in [
-        DbDescriptors::F32(&db),
-        DbDescriptors::F16(&db_f16),
-        DbDescriptors::I8 {
-            data: &db_i8,
-            scale,
-        },
-    ] {
+    for db in encodings(&db, &db_f16, &db_i8, scale) {
         let (gathered, gathered_stats) = run(&mut matcher, &query, db, &points, 0.9);
         let blocks = split_blocks(db, &points, dim);
         let mut out = MatchBuffer::with_capacity(query.len() / dim);
@@ -724,14 +717,7 @@ fn matching_does_not_allocate_after_construction() {
     let mut matcher = LandmarkMatcher::new(expected.len(), 128, 64).unwrap();
     let mut buffer = MatchBuffer::with_capacity(expected.len());
     let mut fixed: heapless::Vec<Match, 64> = heapless::Vec::new();
-    for db in [
-        DbDescriptors::F32(&db),
-        DbDescriptors::F16(&db_f16),
-        DbDescriptors::I8 {
-            data: &db_i8,
-            scale,
-        },
-    ] {
+    for db in encodings(&db, &db_f16, &db_i8, scale) {
         buffer.clear();
         fixed.clear();
         let (allocations, ()) = allocations_during(|| {
@@ -776,14 +762,7 @@ fn matching_throughput() {
     let (db_i8, scale) = to_i8(&db);
     let mut matcher = LandmarkMatcher::new(queries, dim, DEFAULT_TILE_ROWS).unwrap();
     let mut out = MatchBuffer::with_capacity(queries);
-    for db in [
-        DbDescriptors::F32(&db),
-        DbDescriptors::F16(&db_f16),
-        DbDescriptors::I8 {
-            data: &db_i8,
-            scale,
-        },
-    ] {
+    for db in encodings(&db, &db_f16, &db_i8, scale) {
         let mut best = f64::INFINITY;
         for _ in 0..3 {
             out.clear();
@@ -834,14 +813,7 @@ fn the_helper_thread_gives_the_serial_matches_exactly() {
             normalise(&mut q);
             query.extend(q);
         }
-        for db in [
-            DbDescriptors::F32(&db),
-            DbDescriptors::F16(&db_f16),
-            DbDescriptors::I8 {
-                data: &db_i8,
-                scale,
-            },
-        ] {
+        for db in encodings(&db, &db_f16, &db_i8, scale) {
             let blocks = split_blocks(db, &points, dim);
             let mut want = MatchBuffer::with_capacity(queries);
             let mut got = MatchBuffer::with_capacity(queries);

@@ -3,11 +3,10 @@
 //!
 //! Padding is one pixel of zeros on each side and the stride 1 or 2: the depthwise layers of
 //! MobileNetV2. The portable kernel is the reference the vector kernels are tested against.
-//! Channel-first, the vector kernels run the interior columns (every tap inside the row) and
-//! hand the first and last columns back to the portable one, but for the columns between the
-//! last whole vector and the last column, which one more vector overlapping it computes in the
-//! portable kernel's arithmetic; rows above or below the image get
-//! zero weights, so every row takes the same path.
+//! Channel-first, the vector kernels run the interior columns (every tap inside the row), one
+//! more vector overlapping the last computes the columns after it in the portable kernel's
+//! arithmetic, and the first and last columns go back to the portable kernel. Rows above or
+//! below the image get zero weights, so every row takes the same path.
 
 /// The shape of one convolution: `channels` planes of `in_h x in_w` in, `out_h x out_w` out.
 ///
@@ -480,11 +479,6 @@ mod x86 {
         _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(v)))
     }
 
-    /// One kernel row's three taps (`w`, vectors) times the row's input at output columns
-    /// `ox .. ox + 8`, added to `acc`: fused multiply-adds, or with `unfused` a multiply then an
-    /// add, in the portable kernel's order (its exact values). A macro, not a function: a
-    /// `target_feature` function is not inlined at this profile's opt-level, and the call
-    /// spilled every vector.
     /// The left, centre and right taps' inputs of output columns `ox .. ox + 8`.
     macro_rules! row_loads {
         ($stride:expr, $row:expr, $ox:expr) => {{
@@ -500,10 +494,12 @@ mod x86 {
         }};
     }
 
+    /// One kernel row's three taps (`w`, vectors) times the row's input at output columns
+    /// `ox .. ox + 8`, added to `acc`: fused multiply-adds, or with `unfused` a multiply then an
+    /// add, in the portable kernel's order (its exact values). A macro, not a function: a
+    /// `target_feature` function is not inlined at this profile's opt-level, and the call
+    /// spilled every vector.
     macro_rules! row_taps {
-        ($stride:expr, $acc:expr, $row:expr, $ox:expr, $w:expr) => {
-            row_taps!($stride, $acc, $row, $ox, $w, fused)
-        };
         ($stride:expr, $acc:expr, $row:expr, $ox:expr, $w:expr, unfused) => {{
             let (row, ox, w): (&[f32], usize, &[__m256; 3]) = ($row, $ox, $w);
             let (left, centre, right) = row_loads!($stride, row, ox);
@@ -511,7 +507,7 @@ mod x86 {
             let acc = _mm256_add_ps(acc, _mm256_mul_ps(w[1], centre));
             _mm256_add_ps(acc, _mm256_mul_ps(w[2], right))
         }};
-        ($stride:expr, $acc:expr, $row:expr, $ox:expr, $w:expr, fused) => {{
+        ($stride:expr, $acc:expr, $row:expr, $ox:expr, $w:expr) => {{
             let (row, ox, w): (&[f32], usize, &[__m256; 3]) = ($row, $ox, $w);
             let (left, centre, right) = row_loads!($stride, row, ox);
             let acc = _mm256_fmadd_ps(w[0], left, $acc);

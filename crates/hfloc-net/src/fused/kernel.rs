@@ -3,10 +3,15 @@
 //!
 //! Padding is one pixel of zeros on each side and the stride 1 or 2: the depthwise layers of
 //! MobileNetV2. The portable kernel is the reference the vector kernels are tested against.
-//! Channel-first, the vector kernels run the interior columns (every tap inside the row), one
-//! more vector overlapping the last computes the columns after it in the portable kernel's
-//! arithmetic, and the first and last columns go back to the portable kernel. Rows above or
-//! below the image get zero weights, so every row takes the same path.
+//!
+//! Every kernel computes each output in one arithmetic: the bias, then a fused multiply-add per
+//! tap in row-major tap order, so the vector kernels reproduce the portable one exactly (a
+//! zero's sign aside) and no output depends on which path computed it. Channel-first, the vector kernels run the
+//! interior columns of a row (every tap inside the row), one more vector overlapping the last
+//! computes the columns after it, and the first and last columns go back to the portable
+//! kernel; rows above or below the image get zero weights, so every row takes the same path.
+//! On x86 at stride 1, the rows whose three tap rows all lie inside the input run as one
+//! stretch of the flattened plane instead (`inner_rows`).
 
 /// The shape of one convolution: `channels` planes of `in_h x in_w` in, `out_h x out_w` out.
 ///
@@ -260,7 +265,9 @@ fn tap_row(geometry: &Geometry, oy: usize, ky: usize, taps: &[f32; 9]) -> (usize
 mod portable {
     use super::{Clamp, Geometry, tap_row};
 
-    /// One output value at column `ox`, every tap bounds-checked.
+    /// One output value at column `ox`, every tap bounds-checked. `mul_add` is one instruction
+    /// wherever a vector kernel runs (and inlines this); only an x86 CPU without FMA, the
+    /// portable kernel's one production use, pays a library call for it.
     #[inline(always)]
     pub(super) fn column(
         geometry: &Geometry,
@@ -274,7 +281,7 @@ mod portable {
             for (kx, weight) in w.iter().enumerate() {
                 let ix = (ox * geometry.stride + kx).wrapping_sub(1);
                 if ix < geometry.in_w {
-                    acc += weight * row[ix];
+                    acc = weight.mul_add(row[ix], acc);
                 }
             }
         }
@@ -328,7 +335,7 @@ mod portable {
         for &(tap, px) in valid {
             let (w, x) = (&taps[tap * c..(tap + 1) * c], &input[px * c..(px + 1) * c]);
             for ((o, w), x) in out.iter_mut().zip(w).zip(x) {
-                *o += w * x;
+                *o = w.mul_add(*x, *o);
             }
         }
         for o in out {
@@ -399,11 +406,26 @@ fn overlapping_vector(geometry: &Geometry, lanes: usize, covered: usize) -> Opti
     (last + lanes > 1 + covered).then_some(last)
 }
 
-// The vector kernels load and store through fixed-size arrays taken by reference and
-// reinterpreted by value, not through `_mm*_loadu_*` or raw pointers: the dev profile keeps
-// debug assertions on for our crates, where `read_unaligned`, `pointer::add` and raw-pointer
-// accesses carry UB-check branches that spilled every vector to the stack (the same finding
-// as `hfloc_core::matching::kernel`). Each load is bounds-checked once, a predictable branch.
+/// The output rows `[first, end)` of a stride-1 geometry whose three tap rows all lie inside
+/// the input (output row `oy` reads input rows `oy - pad_top ..= oy + 2 - pad_top`): every
+/// row of a band but at the image's top and bottom edges.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn inner_rows(geometry: &Geometry) -> (usize, usize) {
+    let first = geometry.pad_top.min(geometry.out_h);
+    let end = (geometry.in_h + geometry.pad_top)
+        .saturating_sub(2)
+        .min(geometry.out_h);
+    (first, end.max(first))
+}
+
+// The row kernels load and store through fixed-size arrays taken by reference and
+// reinterpreted by value, each load bounds-checked once, a predictable branch. They were
+// written when the dev profile kept debug assertions on for this crate, where `pointer::add`
+// and raw-pointer accesses carry UB-check branches that spilled every vector to the stack
+// (the same finding as `hfloc_core::matching::kernel`). The crate now builds without them
+// (the root Cargo.toml), and x86's flat stretch, whose bounds hold for the whole plane, loads
+// raw.
 
 /// `N` values of `row` from `at`, as an array.
 #[inline(always)]
@@ -440,7 +462,7 @@ fn portable_tail(
         let k = from + i;
         let mut acc = bias[k];
         for &(tap, px) in valid {
-            acc += taps[tap * c + k] * input[px * c + k];
+            acc = taps[tap * c + k].mul_add(input[px * c + k], acc);
         }
         *o = clamp.apply(acc);
     }
@@ -452,7 +474,7 @@ mod x86 {
     use std::arch::x86_64::*;
 
     use super::{
-        Clamp, Geometry, lanes, lanes_mut, overlapping_vector, portable, portable_tail,
+        Clamp, Geometry, inner_rows, lanes, lanes_mut, overlapping_vector, portable, portable_tail,
         vector_columns,
     };
 
@@ -462,14 +484,17 @@ mod x86 {
         unsafe { std::mem::transmute::<[f32; 8], __m256>(lanes::<8>(row, at)) }
     }
 
-    /// Even and odd elements of the 16 floats `a ++ b`.
+    /// Even and odd elements of the 16 floats `a ++ b`, each with its middle two 64-bit
+    /// pairs swapped: `[a0 a2 b0 b2 | a4 a6 b4 b6]` for the even ones. Every tap's inputs
+    /// come in this order, so a stride-2 sum is formed lane by lane in it and put in order
+    /// once ([`pairs_in_order`]), not once per load pair: the lane-crossing permute is the
+    /// costly shuffle.
     #[inline]
     #[target_feature(enable = "avx2")]
-    fn deinterleave(a: __m256, b: __m256) -> (__m256, __m256) {
-        // Per 128-bit lane: [a0 a2 b0 b2 | a4 a6 b4 b6]; then the 64-bit pairs in order.
+    fn deinterleave_pair_swapped(a: __m256, b: __m256) -> (__m256, __m256) {
         let even = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
         let odd = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
-        (pairs_in_order(even), pairs_in_order(odd))
+        (even, odd)
     }
 
     /// 64-bit pairs [p0 p1 p2 p3] -> [p0 p2 p1 p3].
@@ -479,7 +504,8 @@ mod x86 {
         _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(v)))
     }
 
-    /// The left, centre and right taps' inputs of output columns `ox .. ox + 8`.
+    /// The left, centre and right taps' inputs of output columns `ox .. ox + 8`; at stride 2
+    /// in [`deinterleave_pair_swapped`]'s lane order.
     macro_rules! row_loads {
         ($stride:expr, $row:expr, $ox:expr) => {{
             let (row, ox): (&[f32], usize) = ($row, $ox);
@@ -487,26 +513,19 @@ mod x86 {
                 (load(row, ox - 1), load(row, ox), load(row, ox + 1))
             } else {
                 let base = 2 * ox;
-                let (centre, right) = deinterleave(load(row, base), load(row, base + 8));
-                let (_, left) = deinterleave(load(row, base - 2), load(row, base + 6));
+                let (centre, right) =
+                    deinterleave_pair_swapped(load(row, base), load(row, base + 8));
+                let (_, left) = deinterleave_pair_swapped(load(row, base - 2), load(row, base + 6));
                 (left, centre, right)
             }
         }};
     }
 
     /// One kernel row's three taps (`w`, vectors) times the row's input at output columns
-    /// `ox .. ox + 8`, added to `acc`: fused multiply-adds, or with `unfused` a multiply then an
-    /// add, in the portable kernel's order (its exact values). A macro, not a function: a
+    /// `ox .. ox + 8`, added to `acc` by fused multiply-adds. A macro, not a function: a
     /// `target_feature` function is not inlined at this profile's opt-level, and the call
     /// spilled every vector.
     macro_rules! row_taps {
-        ($stride:expr, $acc:expr, $row:expr, $ox:expr, $w:expr, unfused) => {{
-            let (row, ox, w): (&[f32], usize, &[__m256; 3]) = ($row, $ox, $w);
-            let (left, centre, right) = row_loads!($stride, row, ox);
-            let acc = _mm256_add_ps($acc, _mm256_mul_ps(w[0], left));
-            let acc = _mm256_add_ps(acc, _mm256_mul_ps(w[1], centre));
-            _mm256_add_ps(acc, _mm256_mul_ps(w[2], right))
-        }};
         ($stride:expr, $acc:expr, $row:expr, $ox:expr, $w:expr) => {{
             let (row, ox, w): (&[f32], usize, &[__m256; 3]) = ($row, $ox, $w);
             let (left, centre, right) = row_loads!($stride, row, ox);
@@ -590,7 +609,18 @@ mod x86 {
                 *w = _mm256_set1_ps(taps[ky * 3 + kx]);
             }
         }
+        // At stride 1 the inner rows run as one flat stretch; the rows at the image's top and
+        // bottom edges, and planes too narrow or short for it, run a row at a time.
+        let (first, end) = inner_rows(geometry);
+        let flat = STRIDE == 1 && geometry.in_w >= 8 && (end - first) * geometry.in_w >= 10;
+        if flat {
+            // SAFETY: AVX2 and FMA are enabled here; the conditions are the ones just checked.
+            unsafe { inner_rows_flat(geometry, input, taps, &weights, bias, clamp, output) };
+        }
         for (oy, out_row) in output.chunks_exact_mut(out_w).enumerate() {
+            if flat && (first..end).contains(&oy) {
+                continue;
+            }
             let rows = portable::rows(geometry, input, taps, oy);
             // Rows outside the image read row 0 with zero weights (see `tap_row`).
             let w = [0, 1, 2].map(|ky| {
@@ -601,31 +631,161 @@ mod x86 {
                 }
             });
             let mut ox = 1;
+            // The clamped outputs of columns `ox .. ox + 8`, in order.
+            macro_rules! columns {
+                ($ox:expr) => {{
+                    let acc = row_taps!(STRIDE, b, rows[0].0, $ox, w[0]);
+                    let acc = row_taps!(STRIDE, acc, rows[1].0, $ox, w[1]);
+                    let acc = row_taps!(STRIDE, acc, rows[2].0, $ox, w[2]);
+                    let acc = if STRIDE == 2 {
+                        pairs_in_order(acc)
+                    } else {
+                        acc
+                    };
+                    _mm256_min_ps(_mm256_max_ps(acc, lo), hi)
+                }};
+            }
             while ox < 1 + vector {
-                let acc = row_taps!(STRIDE, b, rows[0].0, ox, w[0]);
-                let acc = row_taps!(STRIDE, acc, rows[1].0, ox, w[1]);
-                let acc = row_taps!(STRIDE, acc, rows[2].0, ox, w[2]);
-                let value = _mm256_min_ps(_mm256_max_ps(acc, lo), hi);
+                let value = columns!(ox);
                 // SAFETY: as in `load`.
                 *lanes_mut::<8>(out_row, ox) =
                     unsafe { std::mem::transmute::<__m256, [f32; 8]>(value) };
                 ox += 8;
             }
             if let Some(last) = overlap {
-                let acc = row_taps!(STRIDE, b, rows[0].0, last, w[0], unfused);
-                let acc = row_taps!(STRIDE, acc, rows[1].0, last, w[1], unfused);
-                let acc = row_taps!(STRIDE, acc, rows[2].0, last, w[2], unfused);
                 // SAFETY: as in `load`.
-                let value = unsafe {
-                    std::mem::transmute::<__m256, [f32; 8]>(_mm256_min_ps(
-                        _mm256_max_ps(acc, lo),
-                        hi,
-                    ))
-                };
+                let value = unsafe { std::mem::transmute::<__m256, [f32; 8]>(columns!(last)) };
                 out_row[ox..last + 8].copy_from_slice(&value[ox - last..]);
                 ox = last + 8;
             }
             portable::edges(geometry, rows, out_row, ox, bias, clamp);
+        }
+    }
+
+    /// Stride 1: the [`inner_rows`] as one stretch of the flattened plane. Output `o` reads
+    /// input `o + (ky - pad_top) * w + kx - 1` at every tap, so vectors of 8 consecutive
+    /// outputs run across row ends; the left tap of a row's first column and the right tap of
+    /// its last read the neighbouring row's input, masked to zero (a fused multiply-add of zero
+    /// leaves the sum as skipping the tap does). Only the stretch's first and last values go to
+    /// the portable kernel, so a 20- or 40-column row costs its vectors and nothing per row.
+    /// The loads and stores are raw: the bounds are checked once, here, for the whole stretch.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA; the geometry has stride 1 and at least 8 columns, and its
+    /// inner rows hold at least 10 values.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn inner_rows_flat(
+        geometry: &Geometry,
+        input: &[f32],
+        taps: &[f32; 9],
+        weights: &[[__m256; 3]; 3],
+        bias: f32,
+        clamp: Clamp,
+        output: &mut [f32],
+    ) {
+        let w = geometry.in_w;
+        let (first, end) = inner_rows(geometry);
+        let (start, stop) = (first * w, end * w);
+        // The last vector ends one value before the stretch does, its right taps at input
+        // (end + 2 - pad_top) * w - 1; the first starts one after, its left taps at input 0.
+        assert!(
+            geometry.stride == 1
+                && w >= 8
+                && stop >= start + 10
+                && first >= geometry.pad_top
+                && stop <= output.len()
+                && (end + 2 - geometry.pad_top) * w <= input.len(),
+            "flat depthwise stretch outside its planes"
+        );
+        let below = geometry.pad_top * w + 1;
+        let last_start = stop - 9;
+        let (lo, hi, b) = (
+            _mm256_set1_ps(clamp.lo),
+            _mm256_set1_ps(clamp.hi),
+            _mm256_set1_ps(bias),
+        );
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let (zero, last_column, width, eight) = (
+            _mm256_setzero_si256(),
+            _mm256_set1_epi32(w as i32 - 1),
+            _mm256_set1_epi32(w as i32),
+            _mm256_set1_epi32(8),
+        );
+        // Columns of lanes `c .. c + 8` with `c < 2 w - 8`, brought back into the row (w >= 8).
+        macro_rules! wrapped {
+            ($columns:expr) => {{
+                let columns = $columns;
+                _mm256_sub_epi32(
+                    columns,
+                    _mm256_and_si256(_mm256_cmpgt_epi32(columns, last_column), width),
+                )
+            }};
+        }
+        // The columns of output lanes `o .. o + 8`.
+        macro_rules! columns_at {
+            ($o:expr) => {
+                wrapped!(_mm256_add_epi32(_mm256_set1_epi32(($o % w) as i32), lane))
+            };
+        }
+        let (x, y) = (input.as_ptr(), output.as_mut_ptr());
+        // The 8 outputs from `o`, clamped, for lanes in `columns`.
+        macro_rules! vector {
+            ($o:expr, $columns:expr) => {{
+                let columns = $columns;
+                let first_column = _mm256_castsi256_ps(_mm256_cmpeq_epi32(columns, zero));
+                let last = _mm256_castsi256_ps(_mm256_cmpeq_epi32(columns, last_column));
+                // SAFETY: input `o - below .. o - below + 2 w + 10` lies inside `input` for
+                // every `o` the loops below reach (the assertion above).
+                let mut row = unsafe { x.add($o - below) };
+                let mut acc = b;
+                for row_weights in weights {
+                    // SAFETY: as above.
+                    let (left, centre, right) = unsafe {
+                        (
+                            _mm256_andnot_ps(first_column, _mm256_loadu_ps(row)),
+                            _mm256_loadu_ps(row.add(1)),
+                            _mm256_andnot_ps(last, _mm256_loadu_ps(row.add(2))),
+                        )
+                    };
+                    acc = _mm256_fmadd_ps(row_weights[0], left, acc);
+                    acc = _mm256_fmadd_ps(row_weights[1], centre, acc);
+                    acc = _mm256_fmadd_ps(row_weights[2], right, acc);
+                    // Wrapping: after the last kernel row it points past the taps read.
+                    row = row.wrapping_add(w);
+                }
+                _mm256_min_ps(_mm256_max_ps(acc, lo), hi)
+            }};
+        }
+        // Two vectors a step, two independent chains of nine dependent multiply-adds (8 %
+        // faster than one in the bench's cache-resident planes).
+        let mut o = start + 1;
+        let mut columns = columns_at!(o);
+        while o + 16 < stop {
+            let next = wrapped!(_mm256_add_epi32(columns, eight));
+            let (here, after) = (vector!(o, columns), vector!(o + 8, next));
+            // SAFETY: `o + 16 < stop <= output.len()`.
+            unsafe {
+                _mm256_storeu_ps(y.add(o), here);
+                _mm256_storeu_ps(y.add(o + 8), after);
+            }
+            columns = wrapped!(_mm256_add_epi32(next, eight));
+            o += 16;
+        }
+        if o + 8 < stop {
+            let here = vector!(o, columns);
+            // SAFETY: `o + 8 < stop`.
+            unsafe { _mm256_storeu_ps(y.add(o), here) };
+            o += 8;
+        }
+        if o < stop - 1 {
+            // One more vector, overlapping the one before, ends the stretch.
+            let here = vector!(last_start, columns_at!(last_start));
+            // SAFETY: `last_start + 8 = stop - 1`.
+            unsafe { _mm256_storeu_ps(y.add(last_start), here) };
+        }
+        for (oy, ox) in [(first, 0), (end - 1, w - 1)] {
+            let rows = portable::rows(geometry, input, taps, oy);
+            output[oy * w + ox] = portable::column(geometry, rows, ox, bias, clamp);
         }
     }
 }
@@ -745,14 +905,13 @@ mod aarch64 {
                     unsafe { std::mem::transmute::<float32x4_t, [f32; 4]>(value) };
                 ox += 4;
             }
-            // As on x86: the overlapping vector in the portable kernel's arithmetic.
             if let Some(last) = overlap {
                 let mut acc = b;
                 for (row, w) in rows {
                     let (left, centre, right) = row_loads!(STRIDE, row, last);
-                    acc = vaddq_f32(acc, vmulq_n_f32(left, w[0]));
-                    acc = vaddq_f32(acc, vmulq_n_f32(centre, w[1]));
-                    acc = vaddq_f32(acc, vmulq_n_f32(right, w[2]));
+                    acc = vfmaq_n_f32(acc, left, w[0]);
+                    acc = vfmaq_n_f32(acc, centre, w[1]);
+                    acc = vfmaq_n_f32(acc, right, w[2]);
                 }
                 let value = vminq_f32(vmaxq_f32(acc, lo), hi);
                 // SAFETY: as in `load`.
@@ -909,27 +1068,37 @@ mod tests {
         }
     }
 
-    /// The columns past the vector loop's, which the overlapping vector now computes, keep the
-    /// portable kernel's values bit for bit (they were its columns), so the network's outputs
-    /// do not move with it.
+    /// One arithmetic in every kernel: the vector kernels' outputs equal the portable
+    /// kernel's at every position (`==`, so a zero may differ only in its sign), whole images
+    /// and bands without the top padding row, at both strides and every width the paths split
+    /// at (the flat stretch, the row vectors, the overlapping vector and the scalar columns).
     #[test]
-    fn columns_after_the_vector_loop_keep_the_portable_kernels_exact_values() {
-        // The channel-first vector kernel's lanes.
-        const LANES: usize = if cfg!(target_arch = "aarch64") { 4 } else { 8 };
+    fn vector_kernels_reproduce_the_portable_kernel_exactly() {
         for stride in [1, 2] {
             for in_w in 1..60 {
-                let g = Geometry::padded(2, 4, in_w, stride);
-                let input = values(in_w as u64, g.channels * g.in_plane());
-                let (weights, bias) = (values(3, g.channels * 9), values(5, g.channels));
-                let want = run(Kernel::Portable, &g, &input, &weights, &bias, Clamp::NONE);
-                let got = run(Kernel::best(), &g, &input, &weights, &bias, Clamp::NONE);
-                let (out_w, from) = (g.out_w(), 1 + vector_columns(&g, LANES).min(g.out_w()));
-                for (row, (got, want)) in got.chunks(out_w).zip(want.chunks(out_w)).enumerate() {
-                    for ox in (0..1).chain(from..out_w) {
-                        assert_eq!(
-                            got[ox].to_bits(),
-                            want[ox].to_bits(),
-                            "stride {stride}, width {in_w}, row {row}, column {ox}"
+                for (in_h, pad_top) in [(1, 1), (2, 1), (3, 0), (4, 1), (5, 0), (9, 1), (9, 0)] {
+                    let out_h = if pad_top == 1 {
+                        Geometry::padded(1, in_h, in_w, stride).out_h
+                    } else {
+                        (in_h - 2).div_ceil(stride)
+                    };
+                    let g = Geometry {
+                        channels: 2,
+                        in_h,
+                        in_w,
+                        stride,
+                        pad_top,
+                        out_h,
+                    };
+                    let input = values((in_w * 10 + in_h) as u64, g.channels * g.in_plane());
+                    let (weights, bias) = (values(3, g.channels * 9), values(5, g.channels));
+                    let clamp = Clamp { lo: -0.5, hi: 0.5 };
+                    let want = run(Kernel::Portable, &g, &input, &weights, &bias, clamp);
+                    let got = run(Kernel::best(), &g, &input, &weights, &bias, clamp);
+                    for (i, (got, want)) in got.iter().zip(&want).enumerate() {
+                        assert!(
+                            got == want,
+                            "stride {stride}, {in_w}x{in_h}, pad {pad_top}, output {i}: {got} != {want}"
                         );
                     }
                 }

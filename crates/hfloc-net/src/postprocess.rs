@@ -114,16 +114,23 @@ impl KeypointDetector {
             KeypointLayout::Dense => raw,
         };
         let r = self.config.nms_radius;
-        // Separable max filter over a (2r+1)² window: rows, then columns.
+        // Separable max filter over a (2r+1)² window: rows, then columns. Each pass takes the
+        // maximum with one shifted copy at a time, whole rows at once, so the compiler
+        // vectorises it (a fold over each pixel's window did not, and cost 4 ms at 640x480).
         for y in 0..h {
             let row = &probs[y * w..(y + 1) * w];
             let out = &mut self.row_max[y * w..(y + 1) * w];
-            for (x, o) in out.iter_mut().enumerate() {
-                let (lo, hi) = (x.saturating_sub(r), (x + r + 1).min(w));
-                *o = row[lo..hi]
-                    .iter()
-                    .copied()
-                    .fold(f32::NEG_INFINITY, f32::max);
+            out.copy_from_slice(row);
+            for k in 1..=r.min(w.saturating_sub(1)) {
+                let (left, right) = (&row[..w - k], &row[k..]);
+                out[..w - k]
+                    .iter_mut()
+                    .zip(right)
+                    .for_each(|(o, v)| *o = o.max(*v));
+                out[k..]
+                    .iter_mut()
+                    .zip(left)
+                    .for_each(|(o, v)| *o = o.max(*v));
             }
         }
         for y in 0..h {
@@ -291,6 +298,57 @@ mod tests {
         d.detect(&m, &mut k, &mut s).unwrap();
         assert_eq!(k, vec![[10.0, 10.0], [20.0, 10.0]]);
         assert_eq!(s, vec![0.9, 0.7]);
+    }
+
+    /// The keypoints of `detect` are those a window maximum written from its definition
+    /// keeps, in the same order, at every radius, including windows wider than the image.
+    #[test]
+    fn nms_matches_the_window_maximum_from_its_definition() {
+        let mut seed = 7u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 40) as f32 / (1u64 << 24) as f32
+        };
+        for (h, w) in [(1, 1), (3, 2), (9, 17), (24, 31)] {
+            // Few distinct values, so that ties between neighbours occur.
+            let m: Vec<f32> = (0..h * w).map(|_| (next() * 6.0).floor() / 6.0).collect();
+            for r in 0..6 {
+                let cfg = DetectorConfig {
+                    nms_radius: r,
+                    max_keypoints: h * w,
+                    threshold: 0.1,
+                    border: 0,
+                    subpixel: false,
+                    exposure_target: 0.0,
+                };
+                let mut want: Vec<(f32, usize)> = Vec::new();
+                for y in 0..h {
+                    for x in 0..w {
+                        let mut max = f32::NEG_INFINITY;
+                        for yy in y.saturating_sub(r)..(y + r + 1).min(h) {
+                            for xx in x.saturating_sub(r)..(x + r + 1).min(w) {
+                                max = max.max(m[yy * w + xx]);
+                            }
+                        }
+                        let v = m[y * w + x];
+                        if v >= cfg.threshold && v >= max {
+                            want.push((v, y * w + x));
+                        }
+                    }
+                }
+                want.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+                let want: Vec<[f32; 2]> = want
+                    .iter()
+                    .map(|&(_, i)| [(i % w) as f32, (i / w) as f32])
+                    .collect();
+                let mut d = KeypointDetector::new(KeypointLayout::Dense, h, w, cfg);
+                let (mut k, mut s) = (Vec::new(), Vec::new());
+                d.detect(&m, &mut k, &mut s).unwrap();
+                assert_eq!(k, want, "{w}x{h}, radius {r}");
+            }
+        }
     }
 
     #[test]

@@ -144,9 +144,11 @@ impl WinogradGeometry {
         self.band_rows().len() * self.width
     }
 
-    /// Width of one padded input row: one zero column before, the tiles' reach after.
+    /// Width of one padded input row: one zero column before, the tiles' reach after, rounded
+    /// up to whole tiles (so each tile's six columns are its own four and the next four's
+    /// first two).
     fn padded_width(&self) -> usize {
-        self.tiles_x() * TILE + 2
+        (self.tiles_x() + 1) * TILE
     }
 }
 
@@ -275,15 +277,32 @@ fn input_plane(
             z4[x] = 2.0 * (d1 - d3) - d2 + d4;
             z5[x] = 4.0 * d1 - 5.0 * d3 + d5;
         }
-        // Then across each tile's six columns.
-        for tx in 0..tiles_x {
-            let t = band_row * tiles_x + tx;
-            for i in 0..ALPHA {
-                let d = &strip[i * pw + tx * TILE..][..ALPHA];
-                let across = input_1d(d);
-                for (j, value) in across.into_iter().enumerate() {
-                    out[(i * ALPHA + j) * tiles + t] = value;
-                }
+        // Then across each tile's six columns, the band row's tiles at once: each of the 36
+        // values of consecutive tiles goes to one contiguous run of `out`, so the loop over
+        // the tiles runs in vectors (scattered one value at a time, it took half the
+        // transform's time).
+        let first = band_row * tiles_x;
+        for (row, values) in strip
+            .chunks_exact(pw)
+            .zip(out.chunks_exact_mut(ALPHA * tiles))
+            .take(ALPHA)
+        {
+            let mut runs = values.chunks_exact_mut(tiles);
+            let mut run = || -> &mut [f32] {
+                runs.next()
+                    .and_then(|r| r.get_mut(first..first + tiles_x))
+                    .unwrap_or_default()
+            };
+            let (o0, o1, o2, o3, o4, o5) = (run(), run(), run(), run(), run(), run());
+            let n = tiles_x.min(o5.len());
+            let (own, next) = (
+                row[..TILE * n].chunks_exact(TILE),
+                row[TILE..].chunks_exact(TILE),
+            );
+            for (tx, (a, b)) in own.zip(next).enumerate().take(n) {
+                let v = input_1d(&[a[0], a[1], a[2], a[3], b[0], b[1]]);
+                (o0[tx], o1[tx], o2[tx], o3[tx], o4[tx], o5[tx]) =
+                    (v[0], v[1], v[2], v[3], v[4], v[5]);
             }
         }
     }
@@ -313,30 +332,44 @@ fn output_plane(
 ) {
     let (h, w) = (geometry.band_rows().len(), geometry.width);
     let (tiles_x, tiles) = (geometry.tiles_x(), geometry.tiles());
-    // LANES consecutive tiles at a time (a block may wrap onto the next row of tiles): each of
-    // the 36 values is one contiguous load of LANES.
-    for t in (0..tiles).step_by(LANES) {
-        let n = LANES.min(tiles - t);
-        let mut m = [[0.0f32; LANES]; POINTS];
-        for (a, values) in m.iter_mut().enumerate() {
-            values[..n].copy_from_slice(&tiles_in[a * tiles + t..][..n]);
-        }
-        // Aᵀ down each of the six columns, then across each of the four rows.
-        let mut down = [[[0.0f32; LANES]; ALPHA]; TILE];
-        for j in 0..ALPHA {
-            let column: [Lanes; ALPHA] = std::array::from_fn(|i| m[i * ALPHA + j]);
-            for (r, values) in output_1d(&column).iter().enumerate() {
-                down[r][j] = *values;
+    // Up to LANES consecutive tiles of one row of tiles at a time: each of the 36 values is one
+    // contiguous load, and each output row of the block one contiguous run of the plane.
+    for band_row in 0..geometry.tiles_y() {
+        let y0 = band_row * TILE;
+        for tx0 in (0..tiles_x).step_by(LANES) {
+            let (n, t) = (LANES.min(tiles_x - tx0), band_row * tiles_x + tx0);
+            let mut m = [[0.0f32; LANES]; POINTS];
+            for (a, values) in m.iter_mut().enumerate() {
+                let source = &tiles_in[a * tiles + t..][..n];
+                // A whole block as one fixed-size copy: a copy of `n` values is a call to
+                // `memcpy`, 36 of them a block.
+                match <&Lanes>::try_from(source) {
+                    Ok(block) => *values = *block,
+                    Err(_) => values[..n].copy_from_slice(source),
+                }
             }
-        }
-        let across = down.map(|row| output_1d(&row));
-        for l in 0..n {
-            let (ty, tx) = ((t + l) / tiles_x, (t + l) % tiles_x);
-            let (y0, x0) = (ty * TILE, tx * TILE);
+            // Aᵀ down each of the six columns, then across each of the four rows.
+            let mut down = [[[0.0f32; LANES]; ALPHA]; TILE];
+            for j in 0..ALPHA {
+                let column: [Lanes; ALPHA] = std::array::from_fn(|i| m[i * ALPHA + j]);
+                for (r, values) in output_1d(&column).iter().enumerate() {
+                    down[r][j] = *values;
+                }
+            }
+            let across = down.map(|row| output_1d(&row));
+            // Each output row's run: tile l's four columns side by side, biased and clamped.
+            let x0 = tx0 * TILE;
+            let len = (TILE * n).min(w - x0);
             for (r, row) in across.iter().enumerate().take(h.saturating_sub(y0)) {
-                let line = &mut plane[(y0 + r) * w..][..w];
-                for (q, values) in row.iter().enumerate().take(w.saturating_sub(x0)) {
-                    line[x0 + q] = clamp.apply(values[l] + bias);
+                let mut run = [0.0f32; TILE * LANES];
+                for (l, pixels) in run.chunks_exact_mut(TILE).enumerate() {
+                    for (q, pixel) in pixels.iter_mut().enumerate() {
+                        *pixel = row[q][l];
+                    }
+                }
+                let line = &mut plane[(y0 + r) * w + x0..][..len];
+                for (out, value) in line.iter_mut().zip(&run) {
+                    *out = clamp.apply(value + bias);
                 }
             }
         }

@@ -22,7 +22,7 @@ for side in old new; do
   [ -x "${!side}/hfloc" ] || { echo "ab_features.sh: no executable ${!side}/hfloc" >&2; exit 1; }
 done
 echo "cpu: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //'), $(nproc) cores, load $(cut -d' ' -f1-3 /proc/loadavg)"
-printf '%-8s %-7s %-5s %-3s %9s %9s %9s %9s\n' size threads round side prep_ms local_ms post_ms total_ms
+printf '%-8s %-7s %-5s %-3s %9s %9s %9s %9s\n' size threads round side prep_ms infer_ms post_ms total_ms
 for size in ${SIZES:-640x480 320x240}; do
   for threads in ${THREADS:-1 2}; do
     for round in $(seq "${ROUNDS:-3}"); do
@@ -31,7 +31,7 @@ for size in ${SIZES:-640x480 320x240}; do
         "${!side}/hfloc" features --model "${!model_var}" --width "${size%x*}" --height "${size#*x}" \
           --threads "$threads" --repeat "${REPEAT:-10}" --image "$image" 2>/dev/null \
           | awk -v s="$size" -v t="$threads" -v r="$round" -v side="$side" \
-              'NR == 2 { printf "%-8s %-7s %-5s %-3s %9s %9s %9s %9s\n", s, t, r, side, $5, $6, $8, $9 }'
+              'NR == 2 { printf "%-8s %-7s %-5s %-3s %9s %9.1f %9s %9s\n", s, t, r, side, $5, $6 + $7, $8, $9 }'
       done
     done
   done

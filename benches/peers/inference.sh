@@ -8,7 +8,8 @@
 # and the DISK teacher at 320x240 when build/models/teachers/ has it (DISK at 640x480 runs
 # about 5 s a run: name build/models/teachers/disk-480x640.onnx explicitly). REPEAT (default
 # 10) runs per configuration, after one warm-up. Only local-feature models can be timed on
-# the tract side (`hfloc features`); tract_ms is local inference alone, as ort_ms is.
+# the tract side (`hfloc features`); tract_ms is the model's whole inference (its local and
+# its on-demand global plan, `local_ms + global_ms`) with no pre- or post-processing, as ort_ms is.
 #
 # Needs `bash tools/setup.sh` (venv with onnxruntime) and `cargo build --workspace`.
 set -euo pipefail
@@ -43,7 +44,7 @@ for model in "${models[@]}"; do
       --threads "$threads" --repeat "$repeat" --out "$tmp/ort" >/dev/null
     ort=$("$python" -c "import json,sys; print(json.load(open(sys.argv[1]))['median_ms'])" "$tmp/ort/outputs.json")
     tract=$("$hfloc" features --model "$model" --width "$w" --height "$h" --threads "$threads" --repeat "$repeat" \
-      --image "$image" 2>/dev/null | awk 'NR==2 {print $6}')
+      --image "$image" 2>/dev/null | awk 'NR==2 {print $6 + $7}')
     ratio=$(awk -v a="$tract" -v b="$ort" 'BEGIN {printf "%.2f", a / b}')
     printf '%-34s %9s %7s %10.1f %10.1f %8s\n' "$(basename "$model")" "${w}x${h}" "$threads" "$ort" "$tract" "$ratio"
   done

@@ -38,13 +38,13 @@ for name in "${names[@]}"; do
     --profile-ops 1 2>/dev/null | awk '$1 != "op" && NF == 6 && $5 ~ /^[0-9.]+$/ {s += $5} END {printf "%.0f", s}')
   printf '%-10s %12s %10.1f\n' "$name" "$macs" "$(($(stat -c %s "$(model "$name")") / 1000))e-3"
 done
-printf '%-10s %-8s %-5s %9s %9s\n' network size round local_ms total_ms
+printf '%-10s %-8s %-5s %9s %9s\n' network size round infer_ms total_ms
 for size in 640x480 480x360 320x240; do
   for round in $(seq "${ROUNDS:-3}"); do
     for name in "${names[@]}"; do
       "$hfloc" features --model "$(model "$name")" --width "${size%x*}" --height "${size#*x}" \
         --threads "${THREADS:-1}" --repeat "${REPEAT:-10}" --image "$image" 2>/dev/null \
-        | awk -v n="$name" -v s="$size" -v r="$round" 'NR == 2 { printf "%-10s %-8s %-5s %9s %9s\n", n, s, r, $6, $9 }'
+        | awk -v n="$name" -v s="$size" -v r="$round" 'NR == 2 { printf "%-10s %-8s %-5s %9.1f %9s\n", n, s, r, $6 + $7, $9 }'
     done
   done
 done

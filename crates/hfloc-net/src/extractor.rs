@@ -156,6 +156,9 @@ pub struct FeatureExtractor {
     detector: KeypointDetector,
     local_resampler: Option<Resampler>,
     global_resampler: Option<Resampler>,
+    /// The last [`FeatureExtractor::extract_local`] left its global descriptor to
+    /// [`FeatureExtractor::extract_global`].
+    global_pending: bool,
 }
 
 impl FeatureExtractor {
@@ -173,6 +176,7 @@ impl FeatureExtractor {
             detector,
             local_resampler: None,
             global_resampler: None,
+            global_pending: false,
         })
     }
 
@@ -216,8 +220,9 @@ impl FeatureExtractor {
         Features::with_capacity(self.max_keypoints(), self.dim(), self.global_dim())
     }
 
-    /// Extracts features from an 8-bit grayscale image (`stride` bytes per row) into `out`.
-    /// Allocates only when the source size differs from the previous image's.
+    /// Extracts features from an 8-bit grayscale image (`stride` bytes per row) into `out`:
+    /// [`Self::extract_local`], then [`Self::extract_global`]. Allocates only when the source
+    /// size differs from the previous image's.
     pub fn extract(
         &mut self,
         pixels: &[u8],
@@ -226,7 +231,24 @@ impl FeatureExtractor {
         stride: usize,
         out: &mut Features,
     ) -> Result<(), NetError> {
+        self.extract_local(pixels, width, height, stride, out)?;
+        self.extract_global(out)
+    }
+
+    /// Keypoints and local descriptors into `out`, leaving `out.global` empty when computing
+    /// the global descriptor can wait for [`Self::extract_global`]: a global network of a
+    /// two-network set, or HF-Net's global head where the model runs it on demand
+    /// ([`Model::defers_global`]). A frame localized without retrieval then never pays for it.
+    pub fn extract_local(
+        &mut self,
+        pixels: &[u8],
+        width: usize,
+        height: usize,
+        stride: usize,
+        out: &mut Features,
+    ) -> Result<(), NetError> {
         let mut timings = ExtractTimings::default();
+        self.global_pending = false;
         let t0 = Instant::now();
         let (local, global) = match &mut self.models {
             ModelSet::HfNet(m) | ModelSet::LocalOnly(m) => (m, None),
@@ -243,7 +265,7 @@ impl FeatureExtractor {
         timings.preprocess_ms = ms_since(t0);
 
         let t1 = Instant::now();
-        let outputs = local.run()?;
+        let outputs = local.run_deferring_global()?;
         timings.local_inference_ms = ms_since(t1);
 
         let t2 = Instant::now();
@@ -280,16 +302,22 @@ impl FeatureExtractor {
         }
         out.global.clear();
         if let Some((gi, _)) = layout.global {
-            out.global.extend_from_slice(
-                outputs
-                    .slice(gi)
-                    .ok_or_else(|| missing("global_descriptor"))?,
-            );
+            if local.defers_global() {
+                self.global_pending = true;
+            } else {
+                out.global.extend_from_slice(
+                    outputs
+                        .slice(gi)
+                        .ok_or_else(|| missing("global_descriptor"))?,
+                );
+            }
         }
         drop(outputs);
         timings.postprocess_ms = ms_since(t2);
 
         if let Some(global) = global {
+            // The pixels are the caller's only now: the global network's input is made here,
+            // its run may wait.
             let t3 = Instant::now();
             let resampler =
                 resampler_for(&mut self.global_resampler, width, height, global.layout());
@@ -298,18 +326,47 @@ impl FeatureExtractor {
                 global.with_input(|input| normalize_exposure(input, exposure_target))?;
             }
             timings.preprocess_ms += ms_since(t3);
-            let t4 = Instant::now();
-            let outputs = global.run()?;
-            let gi = global.layout().global.map_or(0, |g| g.0);
-            let g = outputs.slice(gi).ok_or_else(|| NetError::Inference {
-                path: global.path().to_path_buf(),
-                message: "no f32 output `global_descriptor`".into(),
-            })?;
-            out.global.extend_from_slice(g);
-            timings.global_inference_ms = ms_since(t4);
+            self.global_pending = true;
         }
         out.image_size = (width, height);
         out.timings = timings;
+        Ok(())
+    }
+
+    /// The global descriptor of the last [`Self::extract_local`] into `out.global` (the same
+    /// `out`), if that left it to this call; otherwise nothing to do.
+    pub fn extract_global(&mut self, out: &mut Features) -> Result<(), NetError> {
+        if !std::mem::take(&mut self.global_pending) {
+            return Ok(());
+        }
+        let t = Instant::now();
+        match &mut self.models {
+            ModelSet::HfNet(model) => {
+                let global = model.run_deferred_global()?;
+                let values = global
+                    .as_ref()
+                    .and_then(|g| g.as_plain_ram())
+                    .and_then(|v| v.as_slice::<f32>().ok());
+                let Some(values) = values else {
+                    return Err(NetError::Inference {
+                        path: model.path().to_path_buf(),
+                        message: "the cut-off global head gave no f32 `global_descriptor`".into(),
+                    });
+                };
+                out.global.extend_from_slice(values);
+            }
+            ModelSet::TwoNetwork { global, .. } => {
+                let outputs = global.run()?;
+                let gi = global.layout().global.map_or(0, |g| g.0);
+                let g = outputs.slice(gi).ok_or_else(|| NetError::Inference {
+                    path: global.path().to_path_buf(),
+                    message: "no f32 output `global_descriptor`".into(),
+                })?;
+                out.global.extend_from_slice(g);
+            }
+            ModelSet::LocalOnly(_) => {}
+        }
+        out.timings.global_inference_ms += ms_since(t);
         Ok(())
     }
 }

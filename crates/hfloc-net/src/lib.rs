@@ -13,6 +13,7 @@ pub mod fused;
 mod model;
 mod postprocess;
 mod preprocess;
+mod split;
 
 pub use contract::{KeypointLayout, OutputLayout};
 pub use error::NetError;

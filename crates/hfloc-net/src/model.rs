@@ -21,7 +21,9 @@ pub struct ModelConfig {
     /// convolutions as Winograd tiles around tract's products, an int8 network's convolutions
     /// (with AVX2 or VNNI) and casts on hfloc's kernels, and (with one thread) large
     /// MobileNetV2 blocks in bands of rows ([`crate::fused`]), instead of tract's generic
-    /// operators on whole tensors. On by default; off measures and tests against tract's own.
+    /// operators on whole tensors; and HF-Net's global head as a plan of its own, run on
+    /// demand ([`crate::split`]). On by default; off measures and tests against tract's own
+    /// graph in one plan.
     pub fuse_depthwise: bool,
 }
 
@@ -43,6 +45,9 @@ pub struct Model {
     path: PathBuf,
     layout: OutputLayout,
     state: TypedSimpleState,
+    /// HF-Net's global head, cut off `state`'s graph ([`crate::split`]): `state`'s output
+    /// in the global descriptor's slot is the tensor the tail reads.
+    tail: Option<GlobalTail>,
     /// Reused between runs: tract drops its reference after each run, so `Arc::get_mut`
     /// gives the buffer back for the next frame without a new allocation.
     input: Arc<Tensor>,
@@ -51,11 +56,24 @@ pub struct Model {
     identity: String,
 }
 
+/// The global head as its own plan, and the branch tensor of the last local run it has not
+/// consumed yet.
+struct GlobalTail {
+    state: TypedSimpleState,
+    /// The output slot of the global descriptor (of the branch tensor in the local plan).
+    slot: usize,
+    pending: Option<TValue>,
+    /// Put in the branch's slot of a run's outputs while the tail holds the branch: a shared
+    /// empty tensor, so the swap allocates nothing.
+    placeholder: TValue,
+}
+
 impl std::fmt::Debug for Model {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Model")
             .field("path", &self.path)
             .field("layout", &self.layout)
+            .field("global_tail", &self.tail.is_some())
             .finish()
     }
 }
@@ -197,37 +215,42 @@ impl Model {
                 .set_output_fact(index, InferenceFact::default())
                 .map_err(load_err)?;
         }
-        let mut typed = model
+        let typed = model
             .into_typed()
             .and_then(TypedModel::into_decluttered)
             .map_err(load_err)?;
-        if config.fuse_depthwise {
-            let fused = crate::fused::fuse_depthwise(&mut typed).map_err(load_err)?;
-            let winograd = crate::fused::winograd_convolutions(&mut typed, config.threads <= 1)
-                .map_err(load_err)?;
-            let quantized =
-                crate::fused::fuse_quantized_convolutions(&mut typed).map_err(load_err)?;
-            let casts = crate::fused::fuse_casts(&mut typed).map_err(load_err)?;
-            let cast_depthwise =
-                crate::fused::fuse_depthwise_casts(&mut typed).map_err(load_err)?;
-            let banded = if config.threads <= 1 {
-                crate::fused::band_blocks(&mut typed).map_err(load_err)?
+        let global_slot = output_names
+            .iter()
+            .position(|name| name == crate::contract::GLOBAL);
+        let (local, tail) = match global_slot.filter(|_| config.fuse_depthwise) {
+            Some(slot) => match crate::split::cut_global_head(&typed, slot).map_err(load_err)? {
+                Some((local, tail)) => (local, Some((slot, tail))),
+                None => (typed, None),
+            },
+            None => (typed, None),
+        };
+        let typed = optimise(local, config, path).map_err(load_err)?;
+        let tail = tail
+            .map(|(slot, tail)| optimise(tail, config, path).map(|tail| (slot, tail)))
+            .transpose()
+            .map_err(load_err)?;
+        log::debug!(
+            "{}: global head {}",
+            path.display(),
+            if tail.is_some() {
+                "cut off, run on demand"
             } else {
-                0
-            };
-            log::debug!(
-                "{}: {fused} depthwise convolutions fused, {quantized} int8 convolutions and \
-                 {casts} int8 casts on hfloc's kernels ({cast_depthwise} depthwise with \
-                 theirs), {winograd} 3x3 convolutions as Winograd F(4x4, 3x3), {banded} blocks \
-                 banded",
-                path.display()
-            );
-        }
-        let typed = typed.into_optimized().map_err(load_err)?;
+                "in the one graph"
+            }
+        );
 
         let mut outputs = Vec::with_capacity(output_names.len());
         for (index, name) in output_names.into_iter().enumerate() {
-            let fact = typed.output_fact(index).map_err(load_err)?;
+            let fact = match &tail {
+                Some((slot, tail)) if *slot == index => tail.output_fact(0),
+                _ => typed.output_fact(index),
+            }
+            .map_err(load_err)?;
             if fact.datum_type != f32::datum_type() {
                 return Err(contract_err(format!(
                     "output `{name}` is {:?}, expected f32",
@@ -263,12 +286,27 @@ impl Model {
             .into_runnable_with_options(&options)
             .map_err(load_err)?;
         let state = plan.spawn().map_err(load_err)?;
+        let tail = match tail {
+            Some((slot, tail)) => {
+                let plan: Plan = tail
+                    .into_runnable_with_options(&options)
+                    .map_err(load_err)?;
+                Some(GlobalTail {
+                    state: plan.spawn().map_err(load_err)?,
+                    slot,
+                    pending: None,
+                    placeholder: Tensor::zero::<f32>(&[0]).map_err(load_err)?.into_tvalue(),
+                })
+            }
+            None => None,
+        };
         let input =
             Arc::new(Tensor::zero::<f32>(&[1, 1, config.height, config.width]).map_err(load_err)?);
         Ok(Self {
             path: path.to_path_buf(),
             layout,
             state,
+            tail,
             input,
             identity,
         })
@@ -306,18 +344,88 @@ impl Model {
         Ok(fill(slice))
     }
 
-    /// Runs the model on the current input.
+    /// Runs the model on the current input: every output.
     pub fn run(&mut self) -> Result<ModelOutputs, NetError> {
+        let mut outputs = self.run_deferring_global()?;
+        if let Some(global) = self.run_deferred_global()?
+            && let Some(slot) = self.tail.as_ref().map(|tail| tail.slot)
+        {
+            outputs.0[slot] = global;
+        }
+        Ok(outputs)
+    }
+
+    /// Runs the model on the current input but for a global head cut off the graph
+    /// ([`crate::split`]): that output's slot then holds an empty tensor, and
+    /// [`Self::run_deferred_global`] computes it from this run's activations, or nothing does.
+    /// Without a cut-off head this is [`Self::run`].
+    pub fn run_deferring_global(&mut self) -> Result<ModelOutputs, NetError> {
         let input = self.input.clone().into_tvalue();
         let state = &mut self.state;
         let outputs = crate::arena::scope(|| state.run(tvec!(input)));
         #[cfg(target_arch = "x86_64")]
         clear_upper_vector_state();
-        outputs.map(ModelOutputs).map_err(|e| NetError::Inference {
+        let mut outputs = outputs.map_err(|e| self.inference_error(&e))?;
+        if let Some(tail) = &mut self.tail {
+            let branch = outputs
+                .get_mut(tail.slot)
+                .map(|slot| std::mem::replace(slot, tail.placeholder.clone()));
+            tail.pending = branch;
+        }
+        Ok(ModelOutputs(outputs))
+    }
+
+    /// The global descriptor of the last [`Self::run_deferring_global`], computed by the cut-off
+    /// head; `None` when there is none to compute (no such head, or already computed).
+    pub fn run_deferred_global(&mut self) -> Result<Option<TValue>, NetError> {
+        let Some(tail) = &mut self.tail else {
+            return Ok(None);
+        };
+        let Some(branch) = tail.pending.take() else {
+            return Ok(None);
+        };
+        let state = &mut tail.state;
+        let outputs = crate::arena::scope(|| state.run(tvec!(branch)));
+        #[cfg(target_arch = "x86_64")]
+        clear_upper_vector_state();
+        let mut outputs = outputs.map_err(|e| self.inference_error(&e))?;
+        Ok(outputs.pop())
+    }
+
+    /// Whether the global head runs as its own plan, on demand.
+    pub fn defers_global(&self) -> bool {
+        self.tail.is_some()
+    }
+
+    fn inference_error(&self, e: &TractError) -> NetError {
+        NetError::Inference {
             path: self.path.clone(),
             message: format!("{e:#}"),
-        })
+        }
     }
+}
+
+/// hfloc's graph rewrites ([`ModelConfig::fuse_depthwise`]), then tract's optimisation.
+fn optimise(mut typed: TypedModel, config: &ModelConfig, path: &Path) -> TractResult<TypedModel> {
+    if config.fuse_depthwise {
+        let fused = crate::fused::fuse_depthwise(&mut typed)?;
+        let winograd = crate::fused::winograd_convolutions(&mut typed, config.threads <= 1)?;
+        let quantized = crate::fused::fuse_quantized_convolutions(&mut typed)?;
+        let casts = crate::fused::fuse_casts(&mut typed)?;
+        let cast_depthwise = crate::fused::fuse_depthwise_casts(&mut typed)?;
+        let banded = if config.threads <= 1 {
+            crate::fused::band_blocks(&mut typed)?
+        } else {
+            0
+        };
+        log::debug!(
+            "{}: {fused} depthwise convolutions fused, {quantized} int8 convolutions and \
+             {casts} int8 casts on hfloc's kernels ({cast_depthwise} depthwise with theirs), \
+             {winograd} 3x3 convolutions as Winograd F(4x4, 3x3), {banded} blocks banded",
+            path.display()
+        );
+    }
+    typed.into_optimized()
 }
 
 /// One node of the optimised graph in [`Model::profile`].
@@ -343,62 +451,99 @@ impl Model {
             path: self.path.clone(),
             message: format!("{e:#}"),
         };
-        // Every entry exists before the runs, so the timing closure allocates nothing.
-        let mut nodes: Vec<(NodeProfile, bool)> = self
-            .state
-            .model()
-            .nodes()
-            .iter()
-            .map(|node| {
-                let entry = NodeProfile {
-                    name: node.name.clone(),
-                    op: node.op().name().to_string(),
-                    best_ms: f64::INFINITY,
-                    macs: 0,
-                };
-                (entry, false)
-            })
-            .collect();
+        // Every entry exists before the runs, so the timing closures allocate nothing.
+        let mut local = node_entries(&self.state);
+        let mut tail = self
+            .tail
+            .as_ref()
+            .map(|tail| node_entries(&tail.state))
+            .unwrap_or_default();
         for _ in 0..runs.max(1) {
             let input = self.input.clone().into_tvalue();
-            let state = &mut self.state;
-            crate::arena::scope(|| {
-                state.run_plan_with_eval(tvec!(input), |ctx, state, node, inputs| {
-                    let start = Instant::now();
-                    let outputs = tract_onnx::tract_core::plan::eval(ctx, state, node, inputs);
-                    let ms = start.elapsed().as_secs_f64() * 1e3;
-                    if let Some((entry, ran)) = nodes.get_mut(node.id) {
-                        entry.best_ms = entry.best_ms.min(ms);
-                        *ran = true;
-                    }
-                    outputs
-                })
-            })
-            .map_err(err)?;
-            #[cfg(target_arch = "x86_64")]
-            clear_upper_vector_state();
+            let mut outputs = timed_run(&mut self.state, input, &mut local).map_err(err)?;
+            if let Some(global) = &mut self.tail
+                && let Some(branch) = outputs.get_mut(global.slot)
+            {
+                let branch = std::mem::replace(branch, global.placeholder.clone());
+                timed_run(&mut global.state, branch, &mut tail).map_err(err)?;
+            }
         }
-        let model = self.state.model();
-        let mut profile = Vec::with_capacity(nodes.len());
-        for (id, (mut entry, ran)) in nodes.into_iter().enumerate() {
-            if !ran {
-                continue;
+        let mut profile = node_costs(&self.state, local);
+        if let Some(global) = &self.tail {
+            // The tail's source is the local plan's node it was cut at, already listed.
+            let inputs = global.state.model().input_outlets().map_err(err)?;
+            for (id, entry) in tail.iter_mut().enumerate() {
+                entry.1 &= !inputs.iter().any(|input| input.node == id);
             }
-            let costs = model
-                .node_input_facts(id)
-                .and_then(|inputs| model.node(id).op.cost(&inputs));
-            if let Ok(costs) = costs {
-                entry.macs = costs
-                    .iter()
-                    .filter(|(c, _)| matches!(c, tract_onnx::tract_core::ops::Cost::FMA(_)))
-                    .filter_map(|(_, n)| n.to_i64().ok())
-                    .map(|n| n as u64)
-                    .sum();
-            }
-            profile.push(entry);
+            profile.extend(node_costs(&global.state, tail));
         }
         Ok(profile)
     }
+}
+
+/// One empty [`NodeProfile`] per node of `state`'s plan, and whether the node ran.
+fn node_entries(state: &TypedSimpleState) -> Vec<(NodeProfile, bool)> {
+    state
+        .model()
+        .nodes()
+        .iter()
+        .map(|node| {
+            let entry = NodeProfile {
+                name: node.name.clone(),
+                op: node.op().name().to_string(),
+                best_ms: f64::INFINITY,
+                macs: 0,
+            };
+            (entry, false)
+        })
+        .collect()
+}
+
+/// One run of `state` on `input`, each node's time kept in `nodes` if it is its fastest.
+fn timed_run(
+    state: &mut TypedSimpleState,
+    input: TValue,
+    nodes: &mut [(NodeProfile, bool)],
+) -> TractResult<TVec<TValue>> {
+    let outputs = crate::arena::scope(|| {
+        state.run_plan_with_eval(tvec!(input), |ctx, state, node, inputs| {
+            let start = Instant::now();
+            let outputs = tract_onnx::tract_core::plan::eval(ctx, state, node, inputs);
+            let ms = start.elapsed().as_secs_f64() * 1e3;
+            if let Some((entry, ran)) = nodes.get_mut(node.id) {
+                entry.best_ms = entry.best_ms.min(ms);
+                *ran = true;
+            }
+            outputs
+        })
+    });
+    #[cfg(target_arch = "x86_64")]
+    clear_upper_vector_state();
+    outputs
+}
+
+/// The nodes that ran, with the multiply-adds tract counts for each.
+fn node_costs(state: &TypedSimpleState, nodes: Vec<(NodeProfile, bool)>) -> Vec<NodeProfile> {
+    let model = state.model();
+    let mut profile = Vec::with_capacity(nodes.len());
+    for (id, (mut entry, ran)) in nodes.into_iter().enumerate() {
+        if !ran {
+            continue;
+        }
+        let costs = model
+            .node_input_facts(id)
+            .and_then(|inputs| model.node(id).op.cost(&inputs));
+        if let Ok(costs) = costs {
+            entry.macs = costs
+                .iter()
+                .filter(|(c, _)| matches!(c, tract_onnx::tract_core::ops::Cost::FMA(_)))
+                .filter_map(|(_, n)| n.to_i64().ok())
+                .map(|n| n as u64)
+                .sum();
+        }
+        profile.push(entry);
+    }
+    profile
 }
 
 /// tract's x86 kernels return with the upper halves of the vector registers dirty, and while

@@ -354,6 +354,41 @@ fn fused_depthwise_replaces_every_float_depthwise_convolution_and_keeps_the_outp
     }
 }
 
+/// HF-Net's global head cut off the local outputs' graph: a run that defers it leaves its
+/// slot empty, the deferred run gives what a whole run gives, bit for bit, and once only; with
+/// hfloc's rewrites off the graph stays one plan.
+#[test]
+fn the_global_head_runs_on_demand_with_the_whole_runs_values() {
+    let path = root().join("models").join("hfnet-fp32.onnx");
+    let config = |fuse_depthwise| ModelConfig {
+        height: 128,
+        width: 160,
+        threads: 1,
+        fuse_depthwise,
+    };
+    let mut model = model_with_config_fed_the_fountain_image(&path, &config(true));
+    assert!(model.defers_global());
+    let (gi, global_dim) = model.layout().global.unwrap();
+    let (ki, _) = model.layout().keypoints.unwrap();
+    let whole = model.run().unwrap();
+    let (whole_global, whole_keypoints) = (
+        whole.slice(gi).unwrap().to_vec(),
+        whole.slice(ki).unwrap().to_vec(),
+    );
+    drop(whole);
+    assert_eq!(whole_global.len(), global_dim);
+    let local = model.run_deferring_global().unwrap();
+    assert_eq!(local.slice(gi).unwrap().len(), 0);
+    assert_eq!(local.slice(ki).unwrap(), &whole_keypoints[..]);
+    drop(local);
+    let global = model.run_deferred_global().unwrap().unwrap();
+    let values = global.as_plain_ram().unwrap().as_slice::<f32>().unwrap();
+    assert_eq!(values, &whole_global[..]);
+    assert!(model.run_deferred_global().unwrap().is_none());
+    let tracts = model_with_config_fed_the_fountain_image(&path, &config(false));
+    assert!(!tracts.defers_global());
+}
+
 /// The shipped int8 student through tract alone, decluttered, optionally with every int8
 /// convolution and cast on hfloc's kernels (forced on any CPU, so a machine without VNNI runs
 /// the portable product), fed a ramp: the outputs and how many convolutions and casts moved.

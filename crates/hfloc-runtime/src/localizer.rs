@@ -118,7 +118,9 @@ impl LocalizeStatus {
 /// Wall time per stage, in milliseconds, as in the paper's timing table.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StageTimings {
+    /// Feature extraction, the global descriptor's network included when retrieval ran.
     pub features_ms: f64,
+    /// Retrieval: PCA and the nearest references.
     pub global_ms: f64,
     pub covis_ms: f64,
     pub matching_ms: f64,
@@ -372,8 +374,10 @@ impl<'m> Localizer<'m> {
         }
         let mut timings = StageTimings::default();
         let t = Instant::now();
+        // The global descriptor waits until retrieval needs it: a frame the temporal prior's
+        // place localizes never computes it.
         self.extractor
-            .extract(pixels, width, height, stride, &mut self.features)?;
+            .extract_local(pixels, width, height, stride, &mut self.features)?;
         timings.features_ms = ms(t);
 
         let mut result = Localization {
@@ -408,6 +412,9 @@ impl<'m> Localizer<'m> {
             }
         }
 
+        let t = Instant::now();
+        self.extractor.extract_global(&mut self.features)?;
+        result.timings.features_ms += ms(t);
         let t = Instant::now();
         self.retrieve()?;
         result.timings.global_ms = ms(t);

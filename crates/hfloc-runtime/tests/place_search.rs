@@ -251,7 +251,7 @@ fn untimed(mut result: Localization) -> Localization {
 }
 
 #[test]
-fn temporal_prior_is_used_only_when_its_place_gives_the_pose_and_keeps_its_index() {
+fn temporal_prior_is_used_only_when_its_place_gives_the_pose_and_skips_the_global_head() {
     let scene = scene();
     let mut localizer = localizer(&scene.map, true);
 
@@ -260,6 +260,7 @@ fn temporal_prior_is_used_only_when_its_place_gives_the_pose_and_keeps_its_index
     assert_eq!(found.status, LocalizeStatus::Localized, "{found:?}");
     assert_eq!((found.place, found.places_tried), (1, 2), "{found:?}");
     assert!(!found.tried_temporal_prior && !found.used_temporal_prior);
+    assert!(!localizer.features().global.is_empty(), "retrieval ran");
 
     // Same view: the prior's place gives the pose; it is the place retrieval ranked second.
     let hit = run(&mut localizer, &scene.first, None);
@@ -269,6 +270,8 @@ fn temporal_prior_is_used_only_when_its_place_gives_the_pose_and_keeps_its_index
         "{hit:?}"
     );
     assert_eq!((hit.place, hit.places_tried), (1, 1), "{hit:?}");
+    // No retrieval, so the global head never ran.
+    assert!(localizer.features().global.is_empty(), "{hit:?}");
 
     // Another view: the prior's place fails, retrieval's second place localizes.
     let miss = run(&mut localizer, &scene.second, None);
@@ -276,6 +279,7 @@ fn temporal_prior_is_used_only_when_its_place_gives_the_pose_and_keeps_its_index
     assert!(miss.tried_temporal_prior, "{miss:?}");
     assert!(!miss.used_temporal_prior, "{miss:?}");
     assert_eq!((miss.place, miss.places_tried), (1, 3), "{miss:?}");
+    assert!(!localizer.features().global.is_empty(), "retrieval ran");
 }
 
 #[test]

@@ -360,6 +360,10 @@ impl Model {
     /// [`Self::run_deferred_global`] computes it from this run's activations, or nothing does.
     /// Without a cut-off head this is [`Self::run`].
     pub fn run_deferring_global(&mut self) -> Result<ModelOutputs, NetError> {
+        // A branch the last frame left unused is freed before this run allocates its own.
+        if let Some(tail) = &mut self.tail {
+            tail.pending = None;
+        }
         let input = self.input.clone().into_tvalue();
         let state = &mut self.state;
         let outputs = crate::arena::scope(|| state.run(tvec!(input)));

@@ -891,31 +891,29 @@ mod aarch64 {
         for (oy, out_row) in output.chunks_exact_mut(out_w).enumerate() {
             let rows = portable::rows(geometry, input, taps, oy);
             let mut ox = 1;
+            // The clamped outputs of columns `ox .. ox + 4`.
+            macro_rules! columns {
+                ($ox:expr) => {{
+                    let mut acc = b;
+                    for (row, w) in rows {
+                        let (left, centre, right) = row_loads!(STRIDE, row, $ox);
+                        acc = vfmaq_n_f32(acc, left, w[0]);
+                        acc = vfmaq_n_f32(acc, centre, w[1]);
+                        acc = vfmaq_n_f32(acc, right, w[2]);
+                    }
+                    vminq_f32(vmaxq_f32(acc, lo), hi)
+                }};
+            }
             while ox < 1 + vector {
-                let mut acc = b;
-                for (row, w) in rows {
-                    let (left, centre, right) = row_loads!(STRIDE, row, ox);
-                    acc = vfmaq_n_f32(acc, left, w[0]);
-                    acc = vfmaq_n_f32(acc, centre, w[1]);
-                    acc = vfmaq_n_f32(acc, right, w[2]);
-                }
-                let value = vminq_f32(vmaxq_f32(acc, lo), hi);
+                let value = columns!(ox);
                 // SAFETY: as in `load`.
                 *lanes_mut::<4>(out_row, ox) =
                     unsafe { std::mem::transmute::<float32x4_t, [f32; 4]>(value) };
                 ox += 4;
             }
             if let Some(last) = overlap {
-                let mut acc = b;
-                for (row, w) in rows {
-                    let (left, centre, right) = row_loads!(STRIDE, row, last);
-                    acc = vfmaq_n_f32(acc, left, w[0]);
-                    acc = vfmaq_n_f32(acc, centre, w[1]);
-                    acc = vfmaq_n_f32(acc, right, w[2]);
-                }
-                let value = vminq_f32(vmaxq_f32(acc, lo), hi);
                 // SAFETY: as in `load`.
-                let value = unsafe { std::mem::transmute::<float32x4_t, [f32; 4]>(value) };
+                let value = unsafe { std::mem::transmute::<float32x4_t, [f32; 4]>(columns!(last)) };
                 out_row[ox..last + 4].copy_from_slice(&value[ox - last..]);
                 ox = last + 4;
             }

@@ -34,7 +34,7 @@ use hfmap::pairs::ImagePair;
 use hfmap::report::StageSeconds;
 use hfmap::stages::{ReduceSettings, reduce_stage, thread_pool};
 use hfmap::triangulation::TriangulationParams;
-use hfmap::verify::{PairMatches, TwoViewMatch};
+use hfmap::verify::{PairMatches, PairMatching, TwoViewMatch};
 use hfmap::{FeatureSet, ImageFeatures, View};
 use nalgebra::Vector3;
 
@@ -244,6 +244,7 @@ fn main() -> Result<()> {
     let settings = ReduceSettings {
         extractor: &extractor,
         triangulation: &triangulation,
+        pair_matching: PairMatching::Epipolar,
         assemble: AssembleSettings {
             encoding: DescriptorEncoding::F16,
             max_pca_dim: 256,

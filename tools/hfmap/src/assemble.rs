@@ -25,6 +25,22 @@ pub const MAX_PCA_DIM: usize = 1024;
 /// recall at (0.25 m, 2°) on the shared scenes falls (BENCHMARKS.md, "Stand-ins").
 pub const DEFAULT_STAND_IN_COS: f32 = 0.0;
 
+/// How the map stores its local descriptors, as `--descriptors` spells it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DescriptorStorage {
+    F16,
+    I8,
+}
+
+impl DescriptorStorage {
+    pub fn encoding(self) -> DescriptorEncoding {
+        match self {
+            DescriptorStorage::F16 => DescriptorEncoding::F16,
+            DescriptorStorage::I8 => DescriptorEncoding::I8,
+        }
+    }
+}
+
 /// How the map's contents are laid out, beyond the extractor's settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AssembleSettings {

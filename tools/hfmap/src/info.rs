@@ -121,13 +121,18 @@ pub fn render_info(
         let s = &r.seconds;
         let _ = writeln!(
             out,
-            "build                    {} pairs ({} by pose, {} by retrieval), {} putative / {} verified matches, \
-             {} tracks; {:.1} s (extraction {:.1}, matching {:.1}, triangulation {:.1}, writing {:.1}) on {} threads",
+            "build                    {} pairs ({} by pose, {} by retrieval), {} putative / {} verified matches \
+             ({} search), {} tracks; {:.1} s (extraction {:.1}, matching {:.1}, triangulation {:.1}, writing {:.1}) on {} threads",
             r.pairs,
             r.pairs_by_pose,
             r.pairs_by_retrieval,
             r.putative_matches,
             r.verified_matches,
+            if r.pair_matching.is_empty() {
+                "descriptors"
+            } else {
+                &r.pair_matching
+            },
             r.tracks,
             s.total,
             s.extraction,

@@ -7,7 +7,8 @@
 //! 2. [`extract`]: features of every reference with the device's runtime and model, one
 //!    extractor per worker thread;
 //! 3. [`pairs`]: pairs covisible by pose (frustum overlap) and by global retrieval;
-//! 4. [`verify`]: mutual-nearest-neighbour + ratio matching, Sampson check against the poses;
+//! 4. [`verify`]: ratio-test matching among the keypoints near each other's epipolar line
+//!    under the known poses (or over all keypoints, then the Sampson check);
 //! 5. [`tracks`]: consistent tracks by best-first union-find;
 //! 6. [`triangulation`]: DLT + Gauss-Newton with the known poses, outlier and angle checks;
 //! 7. [`assemble`]: PCA of the global descriptors and the map contents, written by

@@ -5,11 +5,10 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
-use clap::{Args, Parser, Subcommand, ValueEnum};
-use hfloc_map::map::DescriptorEncoding;
+use clap::{Args, Parser, Subcommand};
 use hfloc_map::{Map, OpenOptions};
 use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, ModelArgs};
-use hfmap::assemble::{AssembleSettings, DEFAULT_STAND_IN_COS, MAX_PCA_DIM};
+use hfmap::assemble::{AssembleSettings, DEFAULT_STAND_IN_COS, DescriptorStorage, MAX_PCA_DIM};
 use hfmap::info::render_info;
 use hfmap::input::SceneSource;
 use hfmap::pairs::PairParams;
@@ -17,7 +16,7 @@ use hfmap::pipeline::{BuildConfig, build_map};
 use hfmap::report::{read_report, report_path};
 use hfmap::run::{Run, ShardSpec, plan};
 use hfmap::triangulation::TriangulationParams;
-use hfmap::verify::MatchParams;
+use hfmap::verify::{MatchParams, PairMatching};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -45,12 +44,6 @@ enum Command {
     Eval(Box<hfmap::eval::cli::EvalArgs>),
     /// Write one query image as `hfmap eval` degrades it (night, dark), for baselines.
     Degrade(Box<hfmap::eval::cli::DegradeArgs>),
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum Descriptors {
-    F16,
-    I8,
 }
 
 #[derive(Debug, Args)]
@@ -88,9 +81,16 @@ struct BuildArgs {
     /// Most similar references per image by global descriptor (0: no retrieval pairs).
     #[arg(long, default_value_t = PairParams::default().retrieval_top_k)]
     retrieval_top_k: usize,
-    /// Lowe ratio of the mutual-nearest-neighbour matcher.
+    /// How a pair of references is searched for matches: among the keypoints near each
+    /// other's epipolar line, or over all keypoints.
+    #[arg(long, value_enum, default_value_t = MatchParams::default().search)]
+    pair_matching: PairMatching,
+    /// Lowe ratio of the pair matcher.
     #[arg(long, default_value_t = MatchParams::default().ratio)]
     ratio: f32,
+    /// Largest descriptor distance of an epipolar match (unit descriptors: 0 to 2).
+    #[arg(long, default_value_t = MatchParams::default().max_distance)]
+    max_match_distance: f32,
     /// Largest Sampson distance of a verified match, pixels.
     #[arg(long, default_value_t = MatchParams::default().max_sampson_px)]
     max_sampson_px: f64,
@@ -105,8 +105,8 @@ struct BuildArgs {
     min_angle: f64,
 
     /// Local descriptor storage.
-    #[arg(long, value_enum, default_value_t = Descriptors::F16)]
-    descriptors: Descriptors,
+    #[arg(long, value_enum, default_value_t = DescriptorStorage::F16)]
+    descriptors: DescriptorStorage,
     /// Largest PCA dimension of the global descriptor (also capped at references − 1).
     #[arg(long, default_value_t = MAX_PCA_DIM)]
     pca_dim: usize,
@@ -306,8 +306,10 @@ fn build_config(args: &BuildArgs) -> Result<BuildConfig> {
             retrieval_top_k: args.retrieval_top_k,
         },
         matching: MatchParams {
+            search: args.pair_matching,
             ratio: args.ratio,
             max_sampson_px: args.max_sampson_px,
+            max_distance: args.max_match_distance,
         },
         triangulation: TriangulationParams {
             min_views: args.min_views,
@@ -316,10 +318,7 @@ fn build_config(args: &BuildArgs) -> Result<BuildConfig> {
             ..TriangulationParams::default()
         },
         assemble: AssembleSettings {
-            encoding: match args.descriptors {
-                Descriptors::F16 => DescriptorEncoding::F16,
-                Descriptors::I8 => DescriptorEncoding::I8,
-            },
+            encoding: args.descriptors.encoding(),
             max_pca_dim: args.pca_dim,
             stand_in_cos: args.stand_in_cos,
         },

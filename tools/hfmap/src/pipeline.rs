@@ -64,6 +64,13 @@ impl BuildConfig {
                 "the ratio test needs a value in (0, 1]",
             );
         }
+        if !(self.matching.max_distance > 0.0 && self.matching.max_distance.is_finite()) {
+            return bad(
+                "max-match-distance",
+                self.matching.max_distance.to_string(),
+                "must be positive and finite",
+            );
+        }
         if !positive(self.matching.max_sampson_px) {
             return bad(
                 "max-sampson-px",
@@ -139,6 +146,7 @@ impl BuildConfig {
         ReduceSettings {
             extractor: &self.extractor,
             triangulation: &self.triangulation,
+            pair_matching: self.matching.search,
             assemble: self.assemble,
             out: (!self.dry_run).then_some(self.out.as_path()),
             threads: self.threads,

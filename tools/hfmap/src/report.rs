@@ -35,6 +35,10 @@ pub struct BuildReport {
     pub tool_version: String,
     pub model: String,
     pub threads: usize,
+    /// `epipolar` or `descriptors` ([`crate::verify::PairMatching`]); empty in reports
+    /// written before the epipolar search existed (they matched by descriptors).
+    #[serde(default)]
+    pub pair_matching: String,
     pub pairs: usize,
     pub pairs_by_pose: usize,
     pub pairs_by_retrieval: usize,

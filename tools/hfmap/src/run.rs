@@ -47,7 +47,7 @@ use crate::verify::{MatchParams, PairMatches};
 /// The run manifest's file name in a run folder.
 pub const MANIFEST: &str = "run.toml";
 /// Version of the run folder's layout and manifest.
-pub const RUN_FORMAT: u32 = 2;
+pub const RUN_FORMAT: u32 = 3;
 const FEATURES_DIR: &str = "features";
 const MATCHES_DIR: &str = "matches";
 const PAIRS_FILE: &str = "pairs.bin";
@@ -383,21 +383,24 @@ pub fn plan(
 
 /// Reads a run manifest.
 pub fn read_manifest(path: &Path) -> Result<Manifest, BuildError> {
-    let text = std::fs::read_to_string(path).map_err(|e| BuildError::io(path, e))?;
-    let manifest: Manifest = toml::from_str(&text).map_err(|e| BuildError::Manifest {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    if manifest.format != RUN_FORMAT {
-        return Err(BuildError::Manifest {
-            path: path.to_path_buf(),
-            message: format!(
-                "run format {}, this hfmap reads {RUN_FORMAT}",
-                manifest.format
-            ),
-        });
+    /// The one field every format has, read first so that an older run is named as such
+    /// rather than by the first field it lacks.
+    #[derive(Deserialize)]
+    struct Format {
+        format: u32,
     }
-    Ok(manifest)
+    let text = std::fs::read_to_string(path).map_err(|e| BuildError::io(path, e))?;
+    let error = |message: String| BuildError::Manifest {
+        path: path.to_path_buf(),
+        message,
+    };
+    let Format { format } = toml::from_str(&text).map_err(|e| error(e.to_string()))?;
+    if format != RUN_FORMAT {
+        return Err(error(format!(
+            "run format {format}, this hfmap reads {RUN_FORMAT}"
+        )));
+    }
+    toml::from_str(&text).map_err(|e| error(e.to_string()))
 }
 
 /// An opened run folder: its manifest, the references it names (checked against the plan's

@@ -23,7 +23,7 @@ use crate::pairs::{ImagePair, PairParams, select_pairs};
 use crate::report::{BuildReport, ImageReport, StageSeconds, report_path, write_report};
 use crate::tracks::build_tracks;
 use crate::triangulation::{TriangulationParams, triangulate_tracks};
-use crate::verify::{MatchParams, PairMatches, match_pair};
+use crate::verify::{MatchParams, PairMatches, PairMatching, match_pair};
 use hfloc_runtime::settings::ExtractorSettings;
 
 /// A rayon pool of `threads` workers named `hfmap-<i>`.
@@ -238,6 +238,8 @@ pub fn match_stage(
 pub struct ReduceSettings<'a> {
     pub extractor: &'a ExtractorSettings,
     pub triangulation: &'a TriangulationParams,
+    /// How the pairs were matched, for the report.
+    pub pair_matching: PairMatching,
     pub assemble: AssembleSettings,
     /// Where the map goes; `None` for a dry run (nothing written).
     pub out: Option<&'a Path>,
@@ -357,6 +359,7 @@ pub fn reduce_stage(
         tool_version: tool_version(),
         model: model_identity.to_owned(),
         threads: settings.threads,
+        pair_matching: settings.pair_matching.name().to_owned(),
         pairs: matched.len(),
         pairs_by_pose: matched.iter().filter(|m| m.pair.by_pose).count(),
         pairs_by_retrieval: matched.iter().filter(|m| m.pair.by_retrieval).count(),

@@ -1,6 +1,6 @@
 //! The geometric stages end to end on a synthetic scene, without a network: pair selection,
-//! matching, Sampson verification, tracks and triangulation recover the known points and
-//! reject injected outliers.
+//! matching (both searches), Sampson verification, tracks and triangulation recover the known
+//! points and reject injected outliers.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
@@ -10,7 +10,7 @@ use hfmap::geometry::bearings;
 use hfmap::pairs::{PairParams, select_pairs};
 use hfmap::tracks::build_tracks;
 use hfmap::triangulation::{TriangulatedPoint, TriangulationParams, triangulate_tracks};
-use hfmap::verify::{MatchParams, PairMatches, match_pair};
+use hfmap::verify::{MatchParams, PairMatches, PairMatching, match_pair};
 use nalgebra::{Vector2, Vector3};
 
 struct Outcome {
@@ -18,7 +18,16 @@ struct Outcome {
     points: Vec<TriangulatedPoint>,
 }
 
-fn run(scene: &common::Scene) -> Outcome {
+const SEARCHES: [PairMatching; 2] = [PairMatching::Epipolar, PairMatching::Descriptors];
+
+fn params(search: PairMatching) -> MatchParams {
+    MatchParams {
+        search,
+        ..MatchParams::default()
+    }
+}
+
+fn run(scene: &common::Scene, search: PairMatching) -> Outcome {
     let pairs = select_pairs(&scene.views, None, &PairParams::default());
     let all_bearings: Vec<Vec<Vector3<f64>>> = scene
         .views
@@ -34,7 +43,7 @@ fn run(scene: &common::Scene) -> Outcome {
                 &scene.views,
                 &scene.features,
                 &all_bearings,
-                &MatchParams::default(),
+                &params(search),
             )
             .unwrap()
         })
@@ -63,8 +72,14 @@ fn truth_of(scene: &common::Scene, point: &TriangulatedPoint) -> Option<usize> {
 
 #[test]
 fn clean_synthetic_scene_is_recovered_to_a_micrometre() {
+    for search in SEARCHES {
+        clean_scene_is_recovered(search);
+    }
+}
+
+fn clean_scene_is_recovered(search: PairMatching) {
     let scene = common::scene(6, 12.0, 300, 40, 7);
-    let outcome = run(&scene);
+    let outcome = run(&scene, search);
     let seen_twice = (0..scene.points.len())
         .filter(|&p| {
             (0..scene.views.len())
@@ -75,7 +90,7 @@ fn clean_synthetic_scene_is_recovered_to_a_micrometre() {
         .count();
     assert!(
         outcome.points.len() as f64 >= 0.95 * seen_twice as f64,
-        "{} of {seen_twice}",
+        "{search:?}: {} of {seen_twice}",
         outcome.points.len()
     );
     let mut worst: f64 = 0.0;
@@ -83,9 +98,9 @@ fn clean_synthetic_scene_is_recovered_to_a_micrometre() {
         let id = truth_of(&scene, point).expect("a track mixes ground-truth points");
         worst = worst.max((point.xyz - scene.points[id]).norm());
     }
-    assert!(worst < 1e-6, "worst 3D error {worst}");
+    assert!(worst < 1e-6, "{search:?}: worst 3D error {worst}");
     eprintln!(
-        "{} points of {seen_twice} seen twice, worst error {worst:e}",
+        "{search:?}: {} points of {seen_twice} seen twice, worst error {worst:e}",
         outcome.points.len()
     );
     // Each ground-truth point appears at most once: tracks were merged across all pairs.
@@ -129,7 +144,13 @@ fn swapped_descriptors_are_rejected_by_the_epipolar_check() {
     .unwrap();
     let wrong_putative = putative.iter().filter(|(_, j)| swapped.contains(j)).count();
     assert!(wrong_putative >= 20, "{wrong_putative}");
-    let outcome = run(&scene);
+    for search in SEARCHES {
+        swapped_descriptors_make_no_point(&scene, &swapped, search);
+    }
+}
+
+fn swapped_descriptors_make_no_point(scene: &common::Scene, swapped: &[u32], search: PairMatching) {
+    let outcome = run(scene, search);
     let wrong_verified: usize = outcome
         .matches
         .iter()
@@ -143,10 +164,10 @@ fn swapped_descriptors_are_rejected_by_the_epipolar_check() {
     let total_verified: usize = outcome.matches.iter().map(|m| m.verified.len()).sum();
     assert!(
         wrong_verified * 100 <= total_verified,
-        "{wrong_verified} wrong of {total_verified} verified"
+        "{search:?}: {wrong_verified} wrong of {total_verified} verified"
     );
     for point in &outcome.points {
-        let id = truth_of(&scene, point).expect("a wrong match survived into a point");
+        let id = truth_of(scene, point).expect("a wrong match survived into a point");
         assert!((point.xyz - scene.points[id]).norm() < 1e-6);
         assert!(
             !point
@@ -178,8 +199,18 @@ fn an_outlier_on_the_epipolar_line_is_dropped_by_reprojection() {
     let line = f * Vector3::new(p1.x, p1.y, 1.0);
     let dir = Vector2::new(-line.y, line.x).normalize() * 15.0;
     scene.shift(target, kt, [dir.x as f32, dir.y as f32]);
+    for search in SEARCHES {
+        the_shifted_keypoint_is_dropped(&scene, point, (k1, target, kt), search);
+    }
+}
 
-    let outcome = run(&scene);
+fn the_shifted_keypoint_is_dropped(
+    scene: &common::Scene,
+    point: usize,
+    (k1, target, kt): (usize, usize, usize),
+    search: PairMatching,
+) {
+    let outcome = run(scene, search);
     // The shifted keypoint passes the Sampson check against image 1...
     let m12 = outcome
         .matches
@@ -189,7 +220,8 @@ fn an_outlier_on_the_epipolar_line_is_dropped_by_reprojection() {
     assert!(
         m12.verified
             .iter()
-            .any(|v| (v.kp_a, v.kp_b) == (k1 as u32, kt as u32))
+            .any(|v| (v.kp_a, v.kp_b) == (k1 as u32, kt as u32)),
+        "{search:?}"
     );
     // ...so only triangulation can drop it.
     let recovered = outcome
@@ -203,9 +235,109 @@ fn an_outlier_on_the_epipolar_line_is_dropped_by_reprojection() {
         .expect("the point is still triangulated from the other views");
     assert!(
         !recovered.observations.contains(&(target as u32, kt as u32)),
-        "{:?}",
+        "{search:?}: {:?}",
         recovered.observations
     );
     assert!(recovered.observations.len() >= 4);
     assert!((recovered.xyz - scene.points[point]).norm() < 1e-6);
+}
+
+#[test]
+fn a_repeated_descriptor_off_the_epipolar_line_hides_no_match_from_the_epipolar_search() {
+    let mut scene = common::scene(6, 12.0, 300, 40, 13);
+    let (a, b) = (1usize, 2usize);
+    let dim = scene.features.dim;
+    let bearings_of = |scene: &common::Scene, i: usize| {
+        bearings(&scene.views[i].camera, &scene.features.images[i].keypoints)
+    };
+    let (va, vb) = (scene.views[a], scene.views[b]);
+    let essential = hfloc_core::triangulate::essential_from_poses(&va.pose, &vb.pose);
+    let sampson_px = |scene: &common::Scene, ka: usize, kb: usize| {
+        let (ra, rb) = (bearings_of(scene, a), bearings_of(scene, b));
+        hfloc_core::triangulate::sampson_distance_normalized(&essential, &ra[ka], &rb[kb])
+            * va.focal()
+    };
+    // Copy the descriptors of 20 points seen by both images onto distractors of image b that
+    // lie far from the points' epipolar lines: a repeated pattern elsewhere in the image.
+    let mut distractors: Vec<usize> = (0..scene.truth[b].len())
+        .filter(|&k| scene.truth[b][k].is_none())
+        .collect();
+    let mut repeated = Vec::new();
+    for p in 0..scene.points.len() {
+        if repeated.len() == 20 {
+            break;
+        }
+        let (Some(ka), Some(kb)) = (scene.keypoint_of(a, p), scene.keypoint_of(b, p)) else {
+            continue;
+        };
+        let Some(slot) = distractors
+            .iter()
+            .position(|&d| sampson_px(&scene, ka, d) > 50.0)
+        else {
+            continue;
+        };
+        let d = distractors.swap_remove(slot);
+        let desc = &mut scene.features.images[b].descriptors;
+        let copy: Vec<f32> = desc[kb * dim..(kb + 1) * dim].to_vec();
+        desc[d * dim..(d + 1) * dim].copy_from_slice(&copy);
+        repeated.push((ka as u32, kb as u32));
+    }
+    assert_eq!(repeated.len(), 20);
+    // Searched over every keypoint, each repeated point has two equally near candidates and
+    // fails the ratio test.
+    let putative = hfloc_core::matching::mutual_nn_ratio(
+        &scene.features.images[a].descriptors,
+        &scene.features.images[b].descriptors,
+        dim,
+        MatchParams::default().ratio,
+    )
+    .unwrap();
+    assert!(repeated.iter().all(|m| !putative.contains(m)));
+    // Along the epipolar line only the true keypoint is a candidate.
+    let pair = hfmap::pairs::ImagePair {
+        a: a as u32,
+        b: b as u32,
+        by_pose: true,
+        by_retrieval: false,
+    };
+    let all_bearings: Vec<_> = (0..scene.views.len())
+        .map(|i| bearings_of(&scene, i))
+        .collect();
+    let found = match_pair(
+        pair,
+        &scene.views,
+        &scene.features,
+        &all_bearings,
+        &params(PairMatching::Epipolar),
+    )
+    .unwrap();
+    for m in &repeated {
+        assert!(
+            found.verified.iter().any(|v| (v.kp_a, v.kp_b) == *m),
+            "{m:?} not found"
+        );
+    }
+}
+
+#[test]
+fn epipolar_matches_are_mutual_and_within_the_sampson_bound() {
+    let scene = common::scene(6, 12.0, 300, 200, 17);
+    let outcome = run(&scene, PairMatching::Epipolar);
+    let max = MatchParams::default().max_sampson_px;
+    for m in &outcome.matches {
+        let mut a: Vec<u32> = m.verified.iter().map(|v| v.kp_a).collect();
+        let mut b: Vec<u32> = m.verified.iter().map(|v| v.kp_b).collect();
+        a.sort_unstable();
+        b.sort_unstable();
+        let (na, nb) = (a.len(), b.len());
+        a.dedup();
+        b.dedup();
+        assert_eq!((a.len(), b.len()), (na, nb), "a keypoint matched twice");
+        assert!(m.verified.iter().all(|v| v.sampson_px <= max));
+        // 200 random distractors per image: none is close enough in descriptor space.
+        for v in &m.verified {
+            let ta = scene.truth[m.pair.a as usize][v.kp_a as usize];
+            assert!(ta.is_some() && ta == scene.truth[m.pair.b as usize][v.kp_b as usize]);
+        }
+    }
 }

@@ -319,3 +319,27 @@ fn failing_extraction_names_the_shard_and_the_image() {
         "{log}"
     );
 }
+
+#[test]
+fn a_run_of_an_older_format_is_refused_naming_its_format() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    plan(&scene(), "300", &run, &tmp.path().join("map.hfmap"), 1, 1);
+    // A run planned before the epipolar search: format 2, no `search` in `[matching]`.
+    let manifest = run.join(hfmap::run::MANIFEST);
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    let format = format!("format = {}", hfmap::run::RUN_FORMAT);
+    assert!(text.contains(&format), "{text}");
+    let older: String = text
+        .replace(&format, "format = 2")
+        .lines()
+        .filter(|line| !line.starts_with("search ="))
+        .map(|line| format!("{line}\n"))
+        .collect();
+    std::fs::write(&manifest, older).unwrap();
+    let log = stage_fails(&["extract", "--run", run.to_str().unwrap()]);
+    assert!(
+        log.contains("run format 2, this hfmap reads 3") && log.contains("run.toml"),
+        "{log}"
+    );
+}

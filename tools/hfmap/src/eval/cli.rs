@@ -11,7 +11,8 @@ use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, LocalizerArgs, ModelA
 use super::dark::DarkParams;
 use super::night::NightParams;
 use super::{Condition, Degradations, EvalConfig, find_scenes, run_eval};
-use crate::assemble::DEFAULT_STAND_IN_COS;
+use crate::assemble::{DEFAULT_STAND_IN_COS, DescriptorStorage};
+use crate::verify::{MatchParams, PairMatching};
 
 /// The parameters of the degraded conditions, shared by `hfmap eval` and `hfmap degrade`.
 #[derive(Debug, Clone, Args)]
@@ -101,6 +102,12 @@ pub struct EvalArgs {
     /// Stand-in cosine of the maps it builds (`hfmap build --stand-in-cos`; 0: none).
     #[arg(long, default_value_t = DEFAULT_STAND_IN_COS)]
     pub stand_in_cos: f32,
+    /// Local descriptor storage of the maps it builds (`hfmap build --descriptors`).
+    #[arg(long, value_enum, default_value_t = DescriptorStorage::F16)]
+    pub descriptors: DescriptorStorage,
+    /// Pair search of the maps it builds (`hfmap build --pair-matching`).
+    #[arg(long, value_enum, default_value_t = MatchParams::default().search)]
+    pub pair_matching: PairMatching,
     #[command(flatten)]
     pub localizer: LocalizerArgs,
     #[command(flatten)]
@@ -145,6 +152,11 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
         stand_in_cos: args.stand_in_cos,
+        descriptors: args.descriptors.encoding(),
+        matching: MatchParams {
+            search: args.pair_matching,
+            ..MatchParams::default()
+        },
         localizer: args.localizer.apply(LocalizerConfig {
             temporal_prior: false,
             ..LocalizerConfig::default()

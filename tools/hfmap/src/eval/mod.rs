@@ -62,6 +62,10 @@ pub struct EvalConfig {
     pub build_threads: usize,
     /// Stand-in cosine of the maps it builds ([`AssembleSettings::stand_in_cos`]).
     pub stand_in_cos: f32,
+    /// Local descriptor storage of the maps it builds.
+    pub descriptors: DescriptorEncoding,
+    /// Pair matching of the maps it builds.
+    pub matching: MatchParams,
     pub localizer: LocalizerConfig,
     pub conditions: Vec<Condition>,
     /// Parameters of the degraded conditions.
@@ -207,10 +211,10 @@ impl EvalConfig {
             extractor: self.extractor.clone(),
             threads: self.build_threads.max(1),
             pairs: PairParams::default(),
-            matching: MatchParams::default(),
+            matching: self.matching,
             triangulation: TriangulationParams::default(),
             assemble: AssembleSettings {
-                encoding: DescriptorEncoding::F16,
+                encoding: self.descriptors,
                 max_pca_dim: MAX_PCA_DIM,
                 stand_in_cos: self.stand_in_cos,
             },

@@ -9,7 +9,8 @@
 # target/debug from an older commit). MODEL defaults to models/hfnet-fp32.onnx, and OLD_MODEL
 # (the old build's model, when the network changed between the builds) to MODEL; extra
 # `hfloc localize` flags go in LOCALIZE_FLAGS and `hfmap build` flags in BUILD_FLAGS
-# (e.g. BUILD_FLAGS="--width 320 --height 240"). ROUNDS defaults to 2.
+# (e.g. BUILD_FLAGS="--width 320 --height 240"), and OLD_BUILD_FLAGS (the old map's, when
+# the map's settings are what is compared) defaults to BUILD_FLAGS. ROUNDS defaults to 2.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/../.." && pwd)
 cd "$root"
@@ -26,11 +27,13 @@ trap 'rm -rf "$work"' EXIT
 for side in old new; do
   dir=${!side}
   model_var=${side}_model
+  flags=${BUILD_FLAGS:-}
+  [ "$side" = old ] && flags=${OLD_BUILD_FLAGS:-$flags}
   for tool in hfloc hfmap; do
     [ -x "$dir/$tool" ] || { echo "ab_localize.sh: no executable $dir/$tool" >&2; exit 1; }
   done
-  # shellcheck disable=SC2086 # BUILD_FLAGS is a list of flags
-  "$dir/hfmap" build --dataset "$scene" --model "${!model_var}" ${BUILD_FLAGS:-} \
+  # shellcheck disable=SC2086 # the build flags are a list of flags
+  "$dir/hfmap" build --dataset "$scene" --model "${!model_var}" $flags \
     --out "$work/$side.hfmap" >"$work/$side-build.log" 2>&1 \
     || { echo "ab_localize.sh: $dir/hfmap build failed:" >&2; tail -5 "$work/$side-build.log" >&2; exit 1; }
 done

@@ -20,10 +20,14 @@ use crate::triangulation::TriangulatedPoint;
 
 /// Largest PCA output dimension, as in HF-Net (4096 → 1024).
 pub const MAX_PCA_DIM: usize = 1024;
-/// Default [`AssembleSettings::stand_in_cos`]: none. At 0.9 a place of fountain-P11 searches
-/// 2.5x fewer rows (91 % of the pairs of observations of one point are that similar), but day
-/// recall at (0.25 m, 2°) on the shared scenes falls (BENCHMARKS.md, "Stand-ins").
-pub const DEFAULT_STAND_IN_COS: f32 = 0.0;
+/// Default [`AssembleSettings::stand_in_cos`]. At 0.95 a place of fountain-P11's epipolar map
+/// searches 6,652 of its 10,079 rows; lower cosines cost day recall at (0.25 m, 2°) on the
+/// shared scenes (BENCHMARKS.md, "Stand-ins" and "The map's defaults").
+pub const DEFAULT_STAND_IN_COS: f32 = 0.95;
+/// Default local descriptor storage: int8 halves the rows' bytes and runs the device's
+/// integer matching kernels, 1.4-1.5x faster than f16 on AVX2 (BENCHMARKS.md, "The map's
+/// defaults").
+pub const DEFAULT_DESCRIPTORS: DescriptorStorage = DescriptorStorage::I8;
 
 /// How the map stores its local descriptors, as `--descriptors` spells it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

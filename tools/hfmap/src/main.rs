@@ -8,7 +8,9 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use hfloc_map::{Map, OpenOptions};
 use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, ModelArgs};
-use hfmap::assemble::{AssembleSettings, DEFAULT_STAND_IN_COS, DescriptorStorage, MAX_PCA_DIM};
+use hfmap::assemble::{
+    AssembleSettings, DEFAULT_DESCRIPTORS, DEFAULT_STAND_IN_COS, DescriptorStorage, MAX_PCA_DIM,
+};
 use hfmap::info::render_info;
 use hfmap::input::SceneSource;
 use hfmap::pairs::PairParams;
@@ -105,14 +107,14 @@ struct BuildArgs {
     min_angle: f64,
 
     /// Local descriptor storage.
-    #[arg(long, value_enum, default_value_t = DescriptorStorage::F16)]
+    #[arg(long, value_enum, default_value_t = DEFAULT_DESCRIPTORS)]
     descriptors: DescriptorStorage,
     /// Largest PCA dimension of the global descriptor (also capped at references − 1).
     #[arg(long, default_value_t = MAX_PCA_DIM)]
     pca_dim: usize,
     /// Smallest descriptor cosine at which an observation of a point stands in for another
     /// of the same point in matching (the other row is skipped in places that hold both
-    /// images); 0 (the default): every row is searched. 0.9 makes matching 2.5x cheaper.
+    /// images); 0: every row is searched.
     #[arg(long, default_value_t = DEFAULT_STAND_IN_COS)]
     stand_in_cos: f32,
     /// No progress bar.

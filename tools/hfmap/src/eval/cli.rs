@@ -11,7 +11,7 @@ use hfloc_runtime::settings::{DetectorArgs, InputSizeArgs, LocalizerArgs, ModelA
 use super::dark::DarkParams;
 use super::night::NightParams;
 use super::{Condition, Degradations, EvalConfig, find_scenes, run_eval};
-use crate::assemble::{DEFAULT_STAND_IN_COS, DescriptorStorage};
+use crate::assemble::{DEFAULT_DESCRIPTORS, DEFAULT_STAND_IN_COS, DescriptorStorage};
 use crate::verify::{MatchParams, PairMatching};
 
 /// The parameters of the degraded conditions, shared by `hfmap eval` and `hfmap degrade`.
@@ -103,7 +103,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = DEFAULT_STAND_IN_COS)]
     pub stand_in_cos: f32,
     /// Local descriptor storage of the maps it builds (`hfmap build --descriptors`).
-    #[arg(long, value_enum, default_value_t = DescriptorStorage::F16)]
+    #[arg(long, value_enum, default_value_t = DEFAULT_DESCRIPTORS)]
     pub descriptors: DescriptorStorage,
     /// Pair search of the maps it builds (`hfmap build --pair-matching`).
     #[arg(long, value_enum, default_value_t = MatchParams::default().search)]

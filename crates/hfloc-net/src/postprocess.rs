@@ -15,8 +15,10 @@ pub struct DetectorConfig {
     /// would be sampled from padding).
     pub border: usize,
     /// Refine each keypoint to the probability-weighted centroid of its 3x3 neighbourhood:
-    /// the score map is the network's input grid, so at a low input size an integer position
-    /// alone costs a source-pixel quantisation of half the resize factor.
+    /// the score map is the network's input grid, so an integer position alone costs a
+    /// source-pixel quantisation of half the resize factor (0.8 px for a 1024 px frame at
+    /// 640x480). On by default: it lowers the median position errors of the shared scenes
+    /// (BENCHMARKS.md, "Sub-pixel keypoints by default").
     pub subpixel: bool,
     /// Before inference, brighten the frame so that its 99th percentile reaches this level in
     /// [0, 1] ([`crate::preprocess::normalize_exposure`]; 0: off). Keypoints and descriptors
@@ -36,7 +38,7 @@ impl Default for DetectorConfig {
             max_keypoints: 2000,
             threshold: 0.005,
             border: 4,
-            subpixel: false,
+            subpixel: true,
             exposure_target: DEFAULT_EXPOSURE_TARGET,
         }
     }

@@ -333,9 +333,11 @@ mod cli {
         /// Minimum keypoint score [default: the map's, else 0.005].
         #[arg(long)]
         pub keypoint_threshold: Option<f32>,
-        /// Refine keypoints to their 3x3 probability centroid [default: the map's, else off].
-        #[arg(long)]
-        pub subpixel: bool,
+        /// Refine keypoints to their 3x3 probability centroid: `--subpixel` or
+        /// `--subpixel=true`, `--subpixel=false` to keep them on the network's grid
+        /// [default: the map's, else on].
+        #[arg(long, num_args = 0..=1, require_equals = true, default_missing_value = "true", value_name = "BOOL")]
+        pub subpixel: Option<bool>,
         /// Brighten each frame before inference so its 99th percentile reaches this level in
         /// [0, 1], by a gain of 1 to 8; 0: off [default: the map's, else 0.55].
         #[arg(long)]
@@ -366,13 +368,9 @@ mod cli {
                 warn("keypoint-threshold", v.to_string(), d.threshold.to_string());
                 d.threshold = v;
             }
-            if self.subpixel {
-                warn(
-                    "subpixel",
-                    "on".into(),
-                    if d.subpixel { "on" } else { "off" }.into(),
-                );
-                d.subpixel = true;
+            if let Some(v) = self.subpixel {
+                warn("subpixel", v.to_string(), d.subpixel.to_string());
+                d.subpixel = v;
             }
             if let Some(v) = self.exposure_target {
                 warn(
@@ -552,5 +550,42 @@ mod tests {
             matches!(error, SettingsError::GlobalModel { .. }),
             "{error}"
         );
+    }
+}
+
+#[cfg(all(test, feature = "cli"))]
+mod cli_tests {
+    #![allow(clippy::unwrap_used)]
+
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Debug, Parser)]
+    struct Args {
+        #[command(flatten)]
+        detector: DetectorArgs,
+    }
+
+    fn subpixel_after(args: &[&str], base: bool) -> bool {
+        let parsed =
+            Args::try_parse_from(std::iter::once("test").chain(args.iter().copied())).unwrap();
+        let base = DetectorConfig {
+            subpixel: base,
+            ..DetectorConfig::default()
+        };
+        parsed.detector.apply(base, true).subpixel
+    }
+
+    #[test]
+    fn subpixel_is_on_by_default_and_the_flag_turns_it_either_way() {
+        assert!(DetectorConfig::default().subpixel);
+        // Without the flag the base (a map's, or the default) is kept.
+        assert!(subpixel_after(&[], true));
+        assert!(!subpixel_after(&[], false));
+        assert!(subpixel_after(&["--subpixel"], false));
+        assert!(subpixel_after(&["--subpixel=true"], false));
+        assert!(!subpixel_after(&["--subpixel=false"], true));
+        assert!(Args::try_parse_from(["test", "--subpixel=maybe"]).is_err());
     }
 }

@@ -251,6 +251,15 @@ pub fn render_report(ctx: &ReportContext<'_>) -> String {
         "- localizer: {} priors, ratio {}, RANSAC {} px, {} inliers, matching by projection {projection}, temporal prior off (queries are independent)",
         l.num_priors, l.ratio, l.ransac.reprojection_threshold_px, l.ransac.min_inliers
     );
+    if config.map.is_none() {
+        let _ = writeln!(
+            out,
+            "- maps built with the default parameters, pairs matched by the {} search, {} descriptors, stand-in cosine {}",
+            config.matching.search.name(),
+            config.descriptors.name(),
+            config.stand_in_cos
+        );
+    }
     for (scene, map) in ctx.maps {
         let _ = writeln!(out, "- map of {scene}: `{}`", link(&config.out, map));
     }

@@ -34,6 +34,7 @@ pub enum PairMatching {
 }
 
 impl PairMatching {
+    /// As the command line, the run manifest and the build report spell it.
     pub fn name(self) -> &'static str {
         match self {
             PairMatching::Epipolar => "epipolar",

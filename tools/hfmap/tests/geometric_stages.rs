@@ -247,15 +247,21 @@ fn a_repeated_descriptor_off_the_epipolar_line_hides_no_match_from_the_epipolar_
     let mut scene = common::scene(6, 12.0, 300, 40, 13);
     let (a, b) = (1usize, 2usize);
     let dim = scene.features.dim;
-    let bearings_of = |scene: &common::Scene, i: usize| {
-        bearings(&scene.views[i].camera, &scene.features.images[i].keypoints)
-    };
+    // Bearings depend on keypoint positions only, which this test leaves as they are.
+    let all_bearings: Vec<_> = scene
+        .views
+        .iter()
+        .zip(&scene.features.images)
+        .map(|(v, f)| bearings(&v.camera, &f.keypoints))
+        .collect();
     let (va, vb) = (scene.views[a], scene.views[b]);
     let essential = hfloc_core::triangulate::essential_from_poses(&va.pose, &vb.pose);
-    let sampson_px = |scene: &common::Scene, ka: usize, kb: usize| {
-        let (ra, rb) = (bearings_of(scene, a), bearings_of(scene, b));
-        hfloc_core::triangulate::sampson_distance_normalized(&essential, &ra[ka], &rb[kb])
-            * va.focal()
+    let sampson_px = |ka: usize, kb: usize| {
+        hfloc_core::triangulate::sampson_distance_normalized(
+            &essential,
+            &all_bearings[a][ka],
+            &all_bearings[b][kb],
+        ) * va.focal()
     };
     // Copy the descriptors of 20 points seen by both images onto distractors of image b that
     // lie far from the points' epipolar lines: a repeated pattern elsewhere in the image.
@@ -270,10 +276,7 @@ fn a_repeated_descriptor_off_the_epipolar_line_hides_no_match_from_the_epipolar_
         let (Some(ka), Some(kb)) = (scene.keypoint_of(a, p), scene.keypoint_of(b, p)) else {
             continue;
         };
-        let Some(slot) = distractors
-            .iter()
-            .position(|&d| sampson_px(&scene, ka, d) > 50.0)
-        else {
+        let Some(slot) = distractors.iter().position(|&d| sampson_px(ka, d) > 50.0) else {
             continue;
         };
         let d = distractors.swap_remove(slot);
@@ -300,9 +303,6 @@ fn a_repeated_descriptor_off_the_epipolar_line_hides_no_match_from_the_epipolar_
         by_pose: true,
         by_retrieval: false,
     };
-    let all_bearings: Vec<_> = (0..scene.views.len())
-        .map(|i| bearings_of(&scene, i))
-        .collect();
     let found = match_pair(
         pair,
         &scene.views,
